@@ -1,0 +1,160 @@
+"""Every Zenoh key expression of the project, built here and nowhere else.
+
+Layout (docs/design.md):
+    swarm/<fleet>/agent/<id>/state        navigation state
+    swarm/<fleet>/agent/<id>/control      control report
+    swarm/<fleet>/agent/<id>/status       lifecycle status
+    swarm/<fleet>/agent/<id>/ack          acknowledgement of fleet commands
+    swarm/<fleet>/agent/<id>/config       queryable: configuration upload
+    swarm/<fleet>/agent/<id>/config/active   the configuration in force (published on accept)
+    swarm/<fleet>/cmd                     fleet commands
+    swarm/<fleet>/ground/design           the design record
+    swarm/<fleet>/plant/truth             simulator ground truth
+    swarm/<fleet>/viz/scene, viz/poses    Foxglove extras written by the recorder (not on the wire)
+    swarm/<fleet>/alive/<role>/<id>       liveliness tokens
+"""
+
+from __future__ import annotations
+
+import re
+
+from swarm.errors import TransportError
+
+__all__ = [
+    "validate_fleet",
+    "fleet_root",
+    "fleet_all",
+    "agent_state",
+    "agent_control",
+    "agent_status",
+    "agent_ack",
+    "agent_config",
+    "agent_config_active",
+    "all_agent_states",
+    "all_agent_acks",
+    "all_agent_status",
+    "all_agent_controls",
+    "fleet_cmd",
+    "ground_design",
+    "plant_truth",
+    "viz_scene",
+    "viz_poses",
+    "alive",
+    "alive_role",
+    "alive_all",
+    "parse_agent_id",
+    "parse_alive",
+]
+
+_FLEET_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
+ROOT = "swarm"
+
+
+def validate_fleet(fleet: str) -> str:
+    """Fleet names are one key chunk: letters, digits, '_' and '-' only."""
+    if not isinstance(fleet, str) or not _FLEET_RE.match(fleet):
+        raise TransportError(f"fleet name {fleet!r} is invalid: use letters, digits, '_' or '-'")
+    return fleet
+
+
+def fleet_root(fleet: str) -> str:
+    return f"{ROOT}/{validate_fleet(fleet)}"
+
+
+def fleet_all(fleet: str) -> str:
+    return f"{fleet_root(fleet)}/**"
+
+
+def _agent(fleet: str, agent_id: int | str) -> str:
+    return f"{fleet_root(fleet)}/agent/{agent_id}"
+
+
+def agent_state(fleet: str, agent_id: int) -> str:
+    return f"{_agent(fleet, agent_id)}/state"
+
+
+def agent_control(fleet: str, agent_id: int) -> str:
+    return f"{_agent(fleet, agent_id)}/control"
+
+
+def agent_status(fleet: str, agent_id: int) -> str:
+    return f"{_agent(fleet, agent_id)}/status"
+
+
+def agent_ack(fleet: str, agent_id: int) -> str:
+    return f"{_agent(fleet, agent_id)}/ack"
+
+
+def agent_config(fleet: str, agent_id: int) -> str:
+    return f"{_agent(fleet, agent_id)}/config"
+
+
+def agent_config_active(fleet: str, agent_id: int) -> str:
+    return f"{_agent(fleet, agent_id)}/config/active"
+
+
+def all_agent_states(fleet: str) -> str:
+    return f"{_agent(fleet, '*')}/state"
+
+
+def all_agent_acks(fleet: str) -> str:
+    return f"{_agent(fleet, '*')}/ack"
+
+
+def all_agent_status(fleet: str) -> str:
+    return f"{_agent(fleet, '*')}/status"
+
+
+def all_agent_controls(fleet: str) -> str:
+    return f"{_agent(fleet, '*')}/control"
+
+
+def fleet_cmd(fleet: str) -> str:
+    return f"{fleet_root(fleet)}/cmd"
+
+
+def ground_design(fleet: str) -> str:
+    return f"{fleet_root(fleet)}/ground/design"
+
+
+def plant_truth(fleet: str) -> str:
+    return f"{fleet_root(fleet)}/plant/truth"
+
+
+def viz_scene(fleet: str) -> str:
+    return f"{fleet_root(fleet)}/viz/scene"
+
+
+def viz_poses(fleet: str) -> str:
+    return f"{fleet_root(fleet)}/viz/poses"
+
+
+def alive(fleet: str, role: str, ident: int | str) -> str:
+    return f"{fleet_root(fleet)}/alive/{role}/{ident}"
+
+
+def alive_role(fleet: str, role: str) -> str:
+    return f"{fleet_root(fleet)}/alive/{role}/*"
+
+
+def alive_all(fleet: str) -> str:
+    return f"{fleet_root(fleet)}/alive/**"
+
+
+def parse_agent_id(key: str) -> int | None:
+    """The agent id in swarm/<fleet>/agent/<id>/..., or None if the key is not an agent key."""
+    parts = str(key).split("/")
+    if len(parts) >= 4 and parts[0] == ROOT and parts[2] == "agent":
+        try:
+            return int(parts[3])
+        except ValueError:
+            return None
+    return None
+
+
+def parse_alive(key: str) -> tuple[str, str] | None:
+    """(role, id) of a liveliness key swarm/<fleet>/alive/<role>/<id>, else None."""
+    parts = str(key).split("/")
+    if len(parts) == 5 and parts[0] == ROOT and parts[2] == "alive":
+        return parts[3], parts[4]
+    return None

@@ -1,0 +1,91 @@
+"""The paper's control law, eq. (umis), per agent and for the whole formation.
+
+Edge k = (tail i, head j), z_k = p_i - p_j, e_k = ||z_k|| - d_k(t):
+
+    u_i = sum_{k: i tail} (-c e_k + mu_k) zhat_k + sum_{k: i head} (+c e_k + mu_tilde_k) zhat_k
+
+The law is frame-covariant: body-frame relative vectors in, body-frame velocity out. This module
+is the only implementation; agents, the one-process simulator and replay all call it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from swarm.errors import DesignError
+
+__all__ = ["agent_velocity", "formation_velocities", "edge_errors", "mu_at", "TAIL", "HEAD"]
+
+TAIL = 1.0
+HEAD = -1.0
+
+
+def agent_velocity(
+    z: np.ndarray,
+    role_sign: np.ndarray,
+    d: np.ndarray,
+    mu: np.ndarray,
+    gain: float,
+) -> np.ndarray:
+    """Velocity command of one agent.
+
+    z:         (deg, m) z_k = p_tail - p_head of each incident edge, in the agent's frame, m
+    role_sign: (deg,) +1 where the agent is the edge's tail, -1 where it is the head
+    d:         (deg,) desired distances d_k(t), m
+    mu:        (deg,) the agent's own parameter per edge (mu_k as tail, mu_tilde_k as head), m/s
+    gain:      c
+    Returns the (m,) velocity in the same frame as z, m/s.
+    """
+    z = np.asarray(z, dtype=float)
+    if z.ndim != 2:
+        raise DesignError(f"z must be (deg, m), got shape {z.shape}")
+    norm = np.linalg.norm(z, axis=1)
+    if np.any(norm <= 0.0):
+        raise DesignError("two agents coincide: a relative vector has zero length")
+    zhat = z / norm[:, None]
+    e = norm - np.asarray(d, dtype=float)
+    coeff = -gain * np.asarray(role_sign, dtype=float) * e + np.asarray(mu, dtype=float)
+    return coeff @ zhat
+
+
+def edge_errors(p: np.ndarray, edges: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """e_k = ||p_tail - p_head|| - d_k for every edge; edges are 0-based (E, 2)."""
+    z = p[edges[:, 0]] - p[edges[:, 1]]
+    return np.linalg.norm(z, axis=1) - d
+
+
+def formation_velocities(
+    p: np.ndarray,
+    edges: np.ndarray,
+    d: np.ndarray,
+    mu: np.ndarray,
+    mu_tilde: np.ndarray,
+    gain: float,
+) -> np.ndarray:
+    """Vectorized law for all agents: u = -c B D_zhat e + A(mu, mu_tilde) zhat.
+
+    p: (n, m) positions; edges: (E, 2) 0-based (tail, head); d, mu, mu_tilde: (E,).
+    Returns (n, m). Gives the same numbers as agent_velocity applied per agent.
+    """
+    tails, heads = edges[:, 0], edges[:, 1]
+    z = p[tails] - p[heads]
+    norm = np.linalg.norm(z, axis=1)
+    if np.any(norm <= 0.0):
+        raise DesignError("two agents coincide: a relative vector has zero length")
+    zhat = z / norm[:, None]
+    e = norm - d
+    u = np.zeros_like(p, dtype=float)
+    np.add.at(u, tails, ((-gain * e + mu)[:, None]) * zhat)
+    np.add.at(u, heads, ((gain * e + mu_tilde)[:, None]) * zhat)
+    return u
+
+
+def mu_at(
+    translation: np.ndarray,
+    rotation: np.ndarray,
+    scaling: np.ndarray,
+    ds_dt: float,
+    rotation_factor: float = 1.0,
+) -> np.ndarray:
+    """Total parameter mu(t) = mu_v + f(t) mu_omega + s'(t) mu_s (per unit ds/dt)."""
+    return translation + rotation_factor * rotation + ds_dt * scaling

@@ -1,0 +1,382 @@
+"""Every message that crosses the wire, as msgspec Structs, JSON encoded.
+
+Typed decode is the validation: `decode(payload, AgentConfig)` either returns a fully typed
+value or raises WireError naming the field. Every message carries `v`, the schema version.
+Units and frames are in the field names (`_m`, `_m_s`, `_rad`, `_ns`, `_ned`, `_body`); the
+truth frame keeps the exact key names of the contract in docs/design.md.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, Literal, TypeVar
+
+import msgspec
+
+from swarm.errors import WireError
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "ScalingNone",
+    "ScalingConstantRate",
+    "ScalingSine",
+    "ScalingRamp",
+    "ScalingSpec",
+    "MuComponents",
+    "AgentState",
+    "EdgeReport",
+    "LoopTiming",
+    "NeighbourInput",
+    "ControlReport",
+    "AgentStatus",
+    "ConfigEdge",
+    "AgentConfig",
+    "ConfigAck",
+    "FleetCommand",
+    "CommandAck",
+    "DesignEdge",
+    "DesignRecord",
+    "TruthVehicle",
+    "TruthFrame",
+    "MESSAGE_TYPES",
+    "LIFECYCLE_STATES",
+    "encode",
+    "decode",
+    "json_schema",
+]
+
+SCHEMA_VERSION = 1
+
+_T = TypeVar("_T")
+
+Finite = Annotated[float, msgspec.Meta(description="finite float")]
+Vec = list[float]
+AgentId = Annotated[int, msgspec.Meta(ge=1)]
+
+
+class _Msg(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """Base: strict decode (unknown keys are errors), keyword-only construction."""
+
+
+# --- scaling signals: d_k(t) = (1 + s(t)) d_k* ------------------------------------------------
+
+
+class ScalingNone(_Msg, kw_only=True, tag="none", tag_field="kind"):
+    """s(t) = 0."""
+
+
+class ScalingConstantRate(_Msg, kw_only=True, tag="constant_rate", tag_field="kind"):
+    """s(t) = rate * t (1/s)."""
+
+    rate: float
+
+
+class ScalingSine(_Msg, kw_only=True, tag="sine", tag_field="kind"):
+    """s(t) = amplitude * sin(omega t); omega in rad/s."""
+
+    amplitude: float
+    omega: float
+
+
+class ScalingRamp(_Msg, kw_only=True, tag="ramp", tag_field="kind"):
+    """Smooth (C^1, smoothstep) transition of the scale 1+s from `from` to `to` over a window.
+
+    s(t) = from - 1 before start_s, to - 1 after start_s + duration_s. s(0) should be 0, so
+    `from` is normally 1.0.
+    """
+
+    scale_from: float = msgspec.field(name="from", default=1.0)
+    scale_to: float = msgspec.field(name="to")
+    start_s: float = 0.0
+    duration_s: float
+
+
+ScalingSpec = ScalingNone | ScalingConstantRate | ScalingSine | ScalingRamp
+
+
+class MuComponents(_Msg, kw_only=True):
+    """One motion parameter split by component; `scaling` is per unit ds/dt."""
+
+    translation: float = 0.0
+    rotation: float = 0.0
+    scaling: float = 0.0
+
+
+# --- agent -> fleet ------------------------------------------------------------------------------
+
+
+class AgentState(_Msg, kw_only=True):
+    """Stamped navigation state of one agent, as its vehicle reported it.
+
+    Position is geodetic (the common reference a real fleet has through GNSS); velocity is NED.
+    `stamp_ns` is the measurement instant on the wall clock; receivers extrapolate with
+    velocity_ned_m_s to their control instant.
+    """
+
+    v: int = SCHEMA_VERSION
+    agent_id: AgentId
+    seq: int
+    stamp_ns: int
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+    velocity_ned_m_s: Vec
+    yaw_rad: float
+    position_local_ned_m: Vec = []
+    frame: Literal["geodetic"] = "geodetic"
+
+
+class EdgeReport(_Msg, kw_only=True):
+    """One incident edge as the agent saw it at a control tick."""
+
+    edge: int  # edge id k, 1-based, in the order of the scenario's edge list
+    neighbour: int
+    role: Literal["tail", "head"]
+    z_body_m: Vec  # z_k = p_tail - p_head in this agent's body frame
+    measured_m: float
+    desired_m: float
+    error_m: float
+    mu: float  # the total parameter used (translation + rotation*f + scaling*s')
+
+
+class LoopTiming(_Msg, kw_only=True):
+    period_s: float  # since the previous tick
+    jitter_s: float  # period - nominal
+    compute_s: float  # measurement to command
+    data_age_s: float  # oldest input age at the control instant (before extrapolation)
+    deadline_missed: bool = False
+
+
+class NeighbourInput(_Msg, kw_only=True):
+    """Which state the agent used for a neighbour (for --verify)."""
+
+    agent_id: int
+    seq: int
+    stamp_ns: int
+
+
+class ControlReport(_Msg, kw_only=True):
+    v: int = SCHEMA_VERSION
+    agent_id: AgentId
+    seq: int
+    stamp_ns: int  # the control instant all inputs were extrapolated to
+    t_s: float | None  # mission time (since t0), None before start
+    config_id: int
+    own_state: NeighbourInput
+    neighbours: list[NeighbourInput] = []
+    edges: list[EdgeReport] = []
+    command_body_m_s: Vec
+    holding: bool = False
+    hold_reason: str = ""
+    stale_neighbours: list[int] = []
+    timing: LoopTiming
+
+
+LIFECYCLE_STATES = (
+    "starting",
+    "connecting",
+    "waiting_config",
+    "configured",
+    "arming",
+    "taking_off",
+    "ready",
+    "running",
+    "holding",
+    "stopped",
+    "landing",
+    "landed",
+    "error",
+)
+
+LifecycleState = Literal[
+    "starting",
+    "connecting",
+    "waiting_config",
+    "configured",
+    "arming",
+    "taking_off",
+    "ready",
+    "running",
+    "holding",
+    "stopped",
+    "landing",
+    "landed",
+    "error",
+]
+
+
+class AgentStatus(_Msg, kw_only=True):
+    v: int = SCHEMA_VERSION
+    agent_id: AgentId
+    stamp_ns: int
+    state: LifecycleState
+    last_error: str = ""
+    config_id: int | None = None
+    mission_t0_ns: int | None = None
+    stale_neighbours: list[int] = []
+    loop_rate_hz: float = 0.0
+    data_age_s: float = 0.0
+    dropped: dict[str, int] = {}  # malformed messages counted and dropped, by kind
+
+
+# --- ground station -> agent ---------------------------------------------------------------
+
+
+class ConfigEdge(_Msg, kw_only=True):
+    """One of the agent's incident edges and the agent's own share of its parameters."""
+
+    edge: int  # edge id k, 1-based, in the order of the scenario's edge list
+    tail: AgentId
+    head: AgentId
+    d_star_m: Annotated[float, msgspec.Meta(gt=0)]
+    mu: MuComponents  # this agent's own value: mu_k if it is the tail, mu_tilde_k if the head
+
+
+class AgentConfig(_Msg, kw_only=True):
+    """What the ground station uploads to one agent: only its own share."""
+
+    v: int = SCHEMA_VERSION
+    fleet: str
+    agent_id: AgentId
+    config_id: int
+    dims: Literal[2, 3]
+    edges: list[ConfigEdge]
+    gain: Annotated[float, msgspec.Meta(gt=0)]
+    scaling: ScalingSpec = msgspec.field(default_factory=ScalingNone)
+    scale_compensated_rotation: bool = False
+    rate_hz: Annotated[float, msgspec.Meta(gt=0, le=1000)] = 50.0
+    neighbour_timeout_s: Annotated[float, msgspec.Meta(gt=0)] = 0.5
+    altitude_m: float = 10.0  # 2D: flight altitude above home, m
+    extrapolate: bool = True
+    max_speed_m_s: Annotated[float, msgspec.Meta(gt=0)] = 20.0
+
+
+class ConfigAck(_Msg, kw_only=True):
+    v: int = SCHEMA_VERSION
+    agent_id: int
+    config_id: int | None
+    ok: bool
+    reason: str = ""
+
+
+CommandKind = Literal["start", "hold", "resume", "stop", "land"]
+
+
+class FleetCommand(_Msg, kw_only=True):
+    v: int = SCHEMA_VERSION
+    cmd_id: str
+    kind: CommandKind
+    issued_ns: int
+    t0_ns: int | None = None  # start: the common mission epoch
+    targets: list[int] | None = None  # None = every agent
+
+
+class CommandAck(_Msg, kw_only=True):
+    v: int = SCHEMA_VERSION
+    cmd_id: str
+    agent_id: int
+    kind: CommandKind
+    ok: bool
+    reason: str = ""
+    stamp_ns: int = 0
+
+
+class DesignEdge(_Msg, kw_only=True):
+    id: int  # edge id k, 1-based
+    tail: int
+    head: int
+    distance: float
+    mu: MuComponents
+    mu_tilde: MuComponents
+
+
+class DesignRecord(_Msg, kw_only=True):
+    v: int = SCHEMA_VERSION
+    fleet: str
+    scenario: str
+    stamp_ns: int
+    dims: Literal[2, 3]
+    positions: list[Vec]
+    gain: float
+    velocity: Vec
+    angular_velocity: float | Vec
+    scaling: ScalingSpec
+    scale_compensated_rotation: bool = False
+    edges: list[DesignEdge]
+    rigidity: dict[str, Any] = {}
+    scenario_toml: str = ""
+
+
+# --- plant ------------------------------------------------------------------------------------
+
+
+class TruthVehicle(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    id: int
+    position: Vec  # world NED, m
+    velocity: Vec  # world NED, m/s
+    yaw: float  # rad
+
+
+class TruthFrame(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """The contract of docs/design.md (plus `v`)."""
+
+    stamp_ns: int
+    t: float | None
+    vehicles: list[TruthVehicle]
+    v: int = SCHEMA_VERSION
+
+
+MESSAGE_TYPES: dict[str, type] = {
+    "AgentState": AgentState,
+    "ControlReport": ControlReport,
+    "AgentStatus": AgentStatus,
+    "AgentConfig": AgentConfig,
+    "ConfigAck": ConfigAck,
+    "FleetCommand": FleetCommand,
+    "CommandAck": CommandAck,
+    "DesignRecord": DesignRecord,
+    "TruthFrame": TruthFrame,
+}
+
+_encoder = msgspec.json.Encoder()
+_decoders: dict[type, msgspec.json.Decoder] = {}
+
+
+def encode(msg: msgspec.Struct) -> bytes:
+    """JSON bytes of a message. Non-finite floats are refused (JSON has no NaN)."""
+    data = _encoder.encode(msg)
+    # msgspec encodes nan/inf as null; a null where a float belongs would decode as an error on
+    # the other side, so refuse at the source with the offending message named.
+    if b"null" in data and _has_nonfinite(msgspec.to_builtins(msg)):
+        raise WireError(f"{type(msg).__name__} contains a non-finite number")
+    return data
+
+
+def _has_nonfinite(obj: Any) -> bool:
+    if isinstance(obj, float):
+        return not math.isfinite(obj)
+    if isinstance(obj, dict):
+        return any(_has_nonfinite(v) for v in obj.values())
+    if isinstance(obj, list | tuple):
+        return any(_has_nonfinite(v) for v in obj)
+    return False
+
+
+def decode(payload: bytes | bytearray | memoryview | str, kind: type[_T]) -> _T:
+    """Typed decode; raises WireError naming the type and the offending field."""
+    dec = _decoders.get(kind)
+    if dec is None:
+        dec = _decoders[kind] = msgspec.json.Decoder(kind)
+    try:
+        msg = dec.decode(payload)
+    except (msgspec.ValidationError, msgspec.DecodeError) as exc:
+        raise WireError(f"bad {kind.__name__}: {exc}") from None
+    version = getattr(msg, "v", SCHEMA_VERSION)
+    if version != SCHEMA_VERSION:
+        raise WireError(f"bad {kind.__name__}: schema version {version}, expected {SCHEMA_VERSION}")
+    return msg
+
+
+def json_schema(kind: type) -> dict[str, Any]:
+    """JSON schema of a message type (for MCAP channels, encoding 'jsonschema')."""
+    return msgspec.json.schema(kind)

@@ -1,0 +1,534 @@
+"""Zenoh sessions and the few communication patterns the fleet uses, each wrapped once.
+
+- `zenoh_config` is the one place a Zenoh Config is built. Default: peer mode, multicast
+  scouting on the loopback interface only and listening on 127.0.0.1, so every Zenoh program on
+  the machine finds the fleet and nothing leaks onto the LAN. Multi-host runs use client mode
+  and `--connect` to a router (`swarm router`).
+- State: best effort, drop on congestion, high priority (`StatePublisher`); receivers keep the
+  latest value per agent in a RingChannel (`LatestCache`), drained by the control loop, so a slow
+  reader never stalls the session.
+- Configuration upload: request/reply with timeout (`upload_config` / `serve_config`).
+- Fleet commands: published on swarm/<fleet>/cmd, acknowledged per agent on
+  swarm/<fleet>/agent/<id>/ack (`send_command` / `CommandListener`), so both are recorded.
+- Liveliness: one token per process (`declare_alive`) and a watcher (`LivelinessWatcher`).
+
+Malformed payloads are counted in a DropCounter and dropped, never raised into a callback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any, Generic, TypeVar
+
+import msgspec
+import zenoh
+
+from swarm import keys
+from swarm.errors import NoAgentError, TransportError, WireError
+from swarm.messages import (
+    AgentConfig,
+    CommandAck,
+    ConfigAck,
+    FleetCommand,
+    decode,
+    encode,
+)
+
+__all__ = [
+    "ZenohOptions",
+    "add_zenoh_args",
+    "zenoh_config",
+    "open_session",
+    "DropCounter",
+    "StatePublisher",
+    "ReliablePublisher",
+    "LatestCache",
+    "Inbox",
+    "serve_config",
+    "upload_config",
+    "send_command",
+    "CommandListener",
+    "declare_alive",
+    "LivelinessWatcher",
+    "router_main",
+    "AGENT_LEASE_MS",
+]
+
+AGENT_LEASE_MS = 1000
+_T = TypeVar("_T")
+
+# Machine-local discovery: multicast scouting on loopback. The group is Zenoh's default.
+_MULTICAST_ADDRESS = "224.0.0.224:7446"
+
+
+@dataclass(frozen=True)
+class ZenohOptions:
+    """How a process joins the Zenoh network. Build with from_args; pass on with to_argv."""
+
+    mode: str = "peer"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    config_file: str | None = None
+    scouting: bool = True
+    lease_ms: int | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> ZenohOptions:
+        return cls(
+            mode=args.zenoh_mode,
+            connect=tuple(args.connect or ()),
+            listen=tuple(args.listen or ()),
+            config_file=args.zenoh_config or os.environ.get("ZENOH_CONFIG") or None,
+            scouting=not args.no_scouting,
+        )
+
+    def to_argv(self) -> list[str]:
+        argv = ["--zenoh-mode", self.mode]
+        for ep in self.connect:
+            argv += ["--connect", ep]
+        for ep in self.listen:
+            argv += ["--listen", ep]
+        if self.config_file:
+            argv += ["--zenoh-config", self.config_file]
+        if not self.scouting:
+            argv.append("--no-scouting")
+        return argv
+
+
+def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
+    """The shared Zenoh flags of every executable."""
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--zenoh-mode", choices=("peer", "client", "router"), default="peer")
+    g.add_argument("--connect", action="append", metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
+    g.add_argument("--listen", action="append", metavar="ENDPOINT")
+    g.add_argument(
+        "--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file (default: $ZENOH_CONFIG)"
+    )
+    g.add_argument(
+        "--no-scouting", action="store_true", help="disable multicast discovery (use --connect)"
+    )
+
+
+def zenoh_config(opts: ZenohOptions, *, lease_ms: int | None = None) -> zenoh.Config:
+    """The one place every Zenoh Config of the project is built."""
+    if opts.config_file:
+        try:
+            conf = zenoh.Config.from_file(opts.config_file)
+        except Exception as exc:  # zenoh raises its own ZError with the parse message
+            raise TransportError(f"zenoh config {opts.config_file}: {exc}") from None
+    else:
+        conf = zenoh.Config()
+    if not opts.config_file or opts.mode != "peer":
+        conf.insert_json5("mode", json.dumps(opts.mode))
+    if opts.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
+    if opts.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
+    elif not opts.config_file and opts.mode == "peer":
+        conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
+    if not opts.config_file:
+        multicast = opts.scouting and opts.mode != "client"
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
+        if multicast:
+            conf.insert_json5("scouting/multicast/interface", json.dumps("lo"))
+            conf.insert_json5("scouting/multicast/address", json.dumps(_MULTICAST_ADDRESS))
+        # Routers and clients gossip; peers on loopback find each other by multicast.
+        conf.insert_json5("scouting/gossip/enabled", json.dumps(True))
+    lease = lease_ms if lease_ms is not None else opts.lease_ms
+    if lease is not None:
+        conf.insert_json5("transport/link/tx/lease", json.dumps(int(lease)))
+        conf.insert_json5("transport/link/tx/keep_alive", json.dumps(4))
+    for key, value in opts.extra.items():
+        conf.insert_json5(key, json.dumps(value))
+    return conf
+
+
+def open_session(opts: ZenohOptions | None = None, *, lease_ms: int | None = None) -> zenoh.Session:
+    """Open a session (use as a context manager so it is closed)."""
+    opts = opts or ZenohOptions()
+    try:
+        return zenoh.open(zenoh_config(opts, lease_ms=lease_ms))
+    except TransportError:
+        raise
+    except Exception as exc:
+        raise TransportError(f"cannot open a zenoh session ({opts.mode}): {exc}") from None
+
+
+class DropCounter:
+    """Counts malformed messages by kind; thread-safe (incremented from Zenoh callbacks)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._counts: dict[str, int] = {}
+        self.last_reason = ""
+
+    def count(self, kind: str, why: str = "") -> None:
+        with self._lock:
+            self._counts[kind] = self._counts.get(kind, 0) + 1
+            self.last_reason = f"{kind}: {why}"[:300]
+
+    @property
+    def counts(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._counts)
+
+    @property
+    def total(self) -> int:
+        with self._lock:
+            return sum(self._counts.values())
+
+
+def _payload(sample: zenoh.Sample) -> bytes:
+    return sample.payload.to_bytes()
+
+
+class _Publisher:
+    def __init__(self, session: zenoh.Session, key: str, **qos: Any) -> None:
+        self.key = key
+        self._pub = session.declare_publisher(key, **qos)
+
+    def put(self, msg: msgspec.Struct) -> None:
+        self._pub.put(encode(msg))
+
+    def put_bytes(self, payload: bytes) -> None:
+        self._pub.put(payload)
+
+    def close(self) -> None:
+        self._pub.undeclare()
+
+
+class StatePublisher(_Publisher):
+    """Best effort, drop on congestion, high priority: a late state is worse than none."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        super().__init__(
+            session,
+            key,
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.INTERACTIVE_HIGH,
+            reliability=zenoh.Reliability.BEST_EFFORT,
+            express=True,
+        )
+
+
+class ReliablePublisher(_Publisher):
+    """Reliable, blocks on congestion: commands, acks, status, design."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        super().__init__(
+            session,
+            key,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.DATA_HIGH,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+
+
+class LatestCache(Generic[_T]):
+    """Latest decoded message per agent from a RingChannel; poll() drains it (never blocks)."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keyexpr: str,
+        msg_type: type[_T],
+        counter: DropCounter,
+        key_of: Callable[[Any], int] = lambda m: m.agent_id,
+        capacity: int = 64,
+        on_sample: Callable[[zenoh.Sample], bool] | None = None,
+    ) -> None:
+        self._type = msg_type
+        self._counter = counter
+        self._key_of = key_of
+        self._on_sample = on_sample
+        self._latest: dict[int, tuple[_T, int]] = {}
+        self._sub = session.declare_subscriber(keyexpr, zenoh.handlers.RingChannel(capacity))
+
+    def poll(self) -> dict[int, tuple[_T, int]]:
+        """Drain what arrived; return {agent id: (message, receive time ns)}."""
+        while True:
+            sample = self._sub.try_recv()
+            if sample is None:
+                break
+            recv_ns = time.time_ns()
+            if self._on_sample is not None and not self._on_sample(sample):
+                continue
+            try:
+                msg = decode(_payload(sample), self._type)
+                ident = self._key_of(msg)
+                key_id = keys.parse_agent_id(str(sample.key_expr))
+                if key_id is not None and key_id != ident:
+                    raise WireError(f"{self._type.__name__} for agent {ident} on {sample.key_expr}")
+            except WireError as exc:
+                self._counter.count(self._type.__name__, str(exc))
+                continue
+            prev = self._latest.get(ident)
+            stamp = getattr(msg, "stamp_ns", None)
+            if prev is not None and stamp is not None and stamp < getattr(prev[0], "stamp_ns", 0):
+                continue  # out of order: keep the newest measurement (a restart keeps stamps rising)
+            self._latest[ident] = (msg, recv_ns)
+        return self._latest
+
+    def forget(self, ident: int) -> None:
+        self._latest.pop(ident, None)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class Inbox(Generic[_T]):
+    """FIFO of decoded messages filled from a callback (appending never blocks)."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keyexpr: str,
+        msg_type: type[_T],
+        counter: DropCounter,
+        maxlen: int = 10_000,
+    ) -> None:
+        self._type = msg_type
+        self._counter = counter
+        self._queue: deque[tuple[str, _T]] = deque(maxlen=maxlen)
+        self._event = threading.Event()
+        self._sub = session.declare_subscriber(keyexpr, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = decode(_payload(sample), self._type)
+        except WireError as exc:
+            self._counter.count(self._type.__name__, str(exc))
+            return
+        except Exception as exc:  # never raise into the Zenoh runtime
+            self._counter.count(self._type.__name__, repr(exc))
+            return
+        self._queue.append((str(sample.key_expr), msg))
+        self._event.set()
+
+    def drain(self) -> list[tuple[str, _T]]:
+        out = []
+        while self._queue:
+            out.append(self._queue.popleft())
+        self._event.clear()
+        return out
+
+    def wait(self, timeout_s: float) -> bool:
+        """Block (outside any callback) until something arrived or the timeout passed."""
+        return self._event.wait(timeout_s)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def serve_config(
+    session: zenoh.Session,
+    fleet: str,
+    agent_id: int,
+    handler: Callable[[bytes], ConfigAck],
+) -> zenoh.Queryable:
+    """Agent side of the upload. handler validates and returns the ack (it must be quick)."""
+
+    def on_query(query: zenoh.Query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            ack = handler(payload)
+        except Exception as exc:  # a handler bug must still answer, with the reason
+            ack = ConfigAck(agent_id=agent_id, config_id=None, ok=False, reason=f"internal: {exc!r}")
+        query.reply(keys.agent_config(fleet, agent_id), encode(ack))
+
+    return session.declare_queryable(keys.agent_config(fleet, agent_id), on_query, complete=True)
+
+
+def upload_config(
+    session: zenoh.Session, fleet: str, cfg: AgentConfig, timeout_s: float = 2.0
+) -> ConfigAck:
+    """Send one agent its configuration and return its ack.
+
+    Raises NoAgentError at once if no agent serves the key, TransportError on timeout or a
+    reply that is not a ConfigAck.
+    """
+    return request_config_bytes(session, fleet, cfg.agent_id, encode(cfg), timeout_s)
+
+
+def request_config_bytes(
+    session: zenoh.Session, fleet: str, agent_id: int, payload: bytes, timeout_s: float = 2.0
+) -> ConfigAck:
+    """As upload_config, with raw bytes (used to prove that bad uploads are refused)."""
+    key = keys.agent_config(fleet, agent_id)
+    replies = session.get(
+        key,
+        payload=payload,
+        timeout=timeout_s,
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+    )
+    started = time.monotonic()
+    got_any = False
+    for reply in replies:
+        got_any = True
+        if reply.ok is None:
+            raise TransportError(f"agent {agent_id}: error reply {reply.err.payload.to_bytes()!r}")
+        return decode(reply.ok.payload.to_bytes(), ConfigAck)
+    if not got_any and time.monotonic() - started < timeout_s * 0.9:
+        raise NoAgentError(f"no agent {agent_id} in fleet {fleet!r} (nothing serves {key})")
+    raise TransportError(f"agent {agent_id}: no reply to the configuration upload within {timeout_s} s")
+
+
+def send_command(
+    session: zenoh.Session,
+    fleet: str,
+    cmd: FleetCommand,
+    expect: Iterable[int],
+    timeout_s: float = 2.0,
+    retries: int = 2,
+    counter: DropCounter | None = None,
+) -> dict[int, CommandAck]:
+    """Broadcast a fleet command and collect one ack per expected agent.
+
+    The same cmd_id is re-sent to the agents still missing after each timeout slice (agents
+    deduplicate by cmd_id). Returns the acks received; a missing agent is absent from the dict.
+    """
+    expected = set(expect)
+    counter = counter or DropCounter()
+    acks: dict[int, CommandAck] = {}
+    inbox = Inbox(session, keys.all_agent_acks(fleet), CommandAck, counter)
+    pub = ReliablePublisher(session, keys.fleet_cmd(fleet))
+    try:
+        for _attempt in range(retries + 1):
+            missing = expected - set(acks)
+            if not missing:
+                break
+            pub.put(cmd)
+            deadline = time.monotonic() + timeout_s / (retries + 1)
+            while time.monotonic() < deadline and expected - set(acks):
+                inbox.wait(0.02)
+                for _key, ack in inbox.drain():
+                    if ack.cmd_id == cmd.cmd_id and ack.agent_id in expected:
+                        acks[ack.agent_id] = ack
+        return acks
+    finally:
+        inbox.close()
+        pub.close()
+
+
+class CommandListener:
+    """Agent side of fleet commands: new commands for this agent, deduplicated by cmd_id."""
+
+    def __init__(
+        self, session: zenoh.Session, fleet: str, agent_id: int, counter: DropCounter
+    ) -> None:
+        self.agent_id = agent_id
+        self._inbox = Inbox(session, keys.fleet_cmd(fleet), FleetCommand, counter)
+        self._ack_pub = ReliablePublisher(session, keys.agent_ack(fleet, agent_id))
+        self._answered: dict[str, CommandAck] = {}
+
+    def drain(self) -> list[FleetCommand]:
+        fresh = []
+        for _key, cmd in self._inbox.drain():
+            if cmd.targets is not None and self.agent_id not in cmd.targets:
+                continue
+            previous = self._answered.get(cmd.cmd_id)
+            if previous is not None:
+                self._ack_pub.put(previous)  # a retry: our ack was lost, say it again
+                continue
+            fresh.append(cmd)
+        return fresh
+
+    def ack(self, cmd: FleetCommand, ok: bool, reason: str = "") -> CommandAck:
+        ack = CommandAck(
+            cmd_id=cmd.cmd_id,
+            agent_id=self.agent_id,
+            kind=cmd.kind,
+            ok=ok,
+            reason=reason,
+            stamp_ns=time.time_ns(),
+        )
+        self._answered[cmd.cmd_id] = ack
+        if len(self._answered) > 1000:
+            self._answered.pop(next(iter(self._answered)))
+        self._ack_pub.put(ack)
+        return ack
+
+    def wait(self, timeout_s: float) -> bool:
+        return self._inbox.wait(timeout_s)
+
+    def close(self) -> None:
+        self._inbox.close()
+        self._ack_pub.close()
+
+
+def declare_alive(session: zenoh.Session, fleet: str, role: str, ident: int | str) -> Any:
+    """A liveliness token for this process; it disappears when the session dies or closes."""
+    return session.liveliness().declare_token(keys.alive(fleet, role, ident))
+
+
+class LivelinessWatcher:
+    """Which processes of a role are alive, with timestamped join/leave events."""
+
+    def __init__(self, session: zenoh.Session, fleet: str, role: str) -> None:
+        self.role = role
+        self._lock = threading.Lock()
+        self._alive: set[str] = set()
+        self._events: deque[tuple[str, bool, int]] = deque(maxlen=10_000)
+        self._sub = session.liveliness().declare_subscriber(
+            keys.alive_role(fleet, role), self._on_sample, history=True
+        )
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        parsed = keys.parse_alive(str(sample.key_expr))
+        if parsed is None:
+            return
+        ident = parsed[1]
+        is_alive = sample.kind == zenoh.SampleKind.PUT
+        with self._lock:
+            if is_alive:
+                self._alive.add(ident)
+            else:
+                self._alive.discard(ident)
+            self._events.append((ident, is_alive, time.time_ns()))
+
+    def alive(self) -> set[str]:
+        with self._lock:
+            return set(self._alive)
+
+    def events(self) -> list[tuple[str, bool, int]]:
+        with self._lock:
+            out = list(self._events)
+            self._events.clear()
+            return out
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def router_main(argv: list[str]) -> int:
+    """`swarm router`: a Zenoh router (a Python session in router mode) for multi-host runs."""
+    parser = argparse.ArgumentParser(prog="swarm router", description=router_main.__doc__)
+    parser.add_argument(
+        "--listen", action="append", default=None, help="endpoint (default tcp/0.0.0.0:7447)"
+    )
+    parser.add_argument("--zenoh-config", metavar="FILE", default=os.environ.get("ZENOH_CONFIG"))
+    parser.add_argument("--no-scouting", action="store_true")
+    args = parser.parse_args(argv)
+    opts = ZenohOptions(
+        mode="router",
+        listen=tuple(args.listen or ["tcp/0.0.0.0:7447"]),
+        config_file=args.zenoh_config,
+        scouting=not args.no_scouting,
+    )
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    with open_session(opts) as session:
+        print(f"swarm router {session.zid()} listening on {', '.join(opts.listen)}", flush=True)
+        stop.wait()
+    return 0
