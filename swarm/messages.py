@@ -259,7 +259,7 @@ class ConfigAck(_Msg, kw_only=True):
     reason: str = ""
 
 
-CommandKind = Literal["start", "hold", "resume", "stop", "land"]
+CommandKind = Literal["takeoff", "start", "hold", "resume", "stop", "land"]
 
 
 class FleetCommand(_Msg, kw_only=True):

@@ -1,0 +1,58 @@
+# The paper's square as containers: a Zenoh router, the SITL plant, one service per agent,
+# the ground station and the recorder (writing to the `runs` volume). Every swarm process is a
+# Zenoh client of the router and uses the same CLI commands as `swarm run`.
+# The MAVLink link of vehicle i goes plant -> agent<i>:14540+i-1 and back to plant:14580+i-1.
+# Static checks (no Docker engine here): tests/test_compose.py parses this file and checks every
+# command against the project's own argument parsers.
+x-swarm: &swarm
+  build: .
+  image: swarm-scaling:0.1.0
+  depends_on: [router]
+  restart: "no"
+
+services:
+  router:
+    image: eclipse/zenoh:1.10.2
+    command: ["-l", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
+    ports: ["7447:7447"]
+
+  recorder:
+    <<: *swarm
+    command: ["python", "-m", "swarm.cli", "record", "--fleet", "demo", "--out", "/runs/run.mcap",
+              "--scenario", "scenarios/paper_square.toml",
+              "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--no-scouting"]
+    volumes: ["runs:/runs"]
+
+  plant:
+    <<: *swarm
+    command: ["python", "-m", "sitl_plant", "--vehicles", "4", "--fleet", "demo",
+              "--scenario", "scenarios/paper_square.toml", "--gcs-port", "0",
+              "--agent-host", "agent{id}",
+              "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--no-scouting"]
+
+  agent1:
+    <<: *swarm
+    command: ["python", "-m", "agent_proc", "--fleet", "demo", "--id", "1", "--plant-host", "plant",
+              "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--no-scouting"]
+  agent2:
+    <<: *swarm
+    command: ["python", "-m", "agent_proc", "--fleet", "demo", "--id", "2", "--plant-host", "plant",
+              "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--no-scouting"]
+  agent3:
+    <<: *swarm
+    command: ["python", "-m", "agent_proc", "--fleet", "demo", "--id", "3", "--plant-host", "plant",
+              "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--no-scouting"]
+  agent4:
+    <<: *swarm
+    command: ["python", "-m", "agent_proc", "--fleet", "demo", "--id", "4", "--plant-host", "plant",
+              "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--no-scouting"]
+
+  ground:
+    <<: *swarm
+    depends_on: [router, recorder, plant, agent1, agent2, agent3, agent4]
+    command: ["python", "-m", "ground_station", "run", "scenarios/paper_square.toml",
+              "--fleet", "demo", "--duration", "20",
+              "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--no-scouting"]
+
+volumes:
+  runs: {}
