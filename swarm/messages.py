@@ -52,6 +52,10 @@ _T = TypeVar("_T")
 Finite = Annotated[float, msgspec.Meta(description="finite float")]
 Vec = list[float]
 AgentId = Annotated[int, msgspec.Meta(ge=1)]
+# Wall-clock nanoseconds: int64 range, never negative (an unbounded stamp could pin a cache).
+StampNs = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
+Lat = Annotated[float, msgspec.Meta(ge=-90.0, le=90.0)]
+Lon = Annotated[float, msgspec.Meta(ge=-180.0, le=180.0)]
 
 
 class _Msg(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -116,9 +120,9 @@ class AgentState(_Msg, kw_only=True):
     v: int = SCHEMA_VERSION
     agent_id: AgentId
     seq: int
-    stamp_ns: int
-    lat_deg: float
-    lon_deg: float
+    stamp_ns: StampNs
+    lat_deg: Lat
+    lon_deg: Lon
     alt_m: float
     velocity_ned_m_s: Vec
     yaw_rad: float
@@ -152,14 +156,14 @@ class NeighbourInput(_Msg, kw_only=True):
 
     agent_id: int
     seq: int
-    stamp_ns: int
+    stamp_ns: StampNs
 
 
 class ControlReport(_Msg, kw_only=True):
     v: int = SCHEMA_VERSION
     agent_id: AgentId
     seq: int
-    stamp_ns: int  # the control instant all inputs were extrapolated to
+    stamp_ns: StampNs  # the control instant all inputs were extrapolated to
     t_s: float | None  # mission time (since t0), None before start
     config_id: int
     own_state: NeighbourInput
@@ -170,6 +174,7 @@ class ControlReport(_Msg, kw_only=True):
     hold_reason: str = ""
     stale_neighbours: list[int] = []
     timing: LoopTiming
+    command_clipped: bool = False  # the law's output exceeded config.max_speed_m_s and was scaled down
 
 
 LIFECYCLE_STATES = (
@@ -208,15 +213,16 @@ LifecycleState = Literal[
 class AgentStatus(_Msg, kw_only=True):
     v: int = SCHEMA_VERSION
     agent_id: AgentId
-    stamp_ns: int
+    stamp_ns: StampNs
     state: LifecycleState
     last_error: str = ""
     config_id: int | None = None
-    mission_t0_ns: int | None = None
+    mission_t0_ns: StampNs | None = None
     stale_neighbours: list[int] = []
     loop_rate_hz: float = 0.0
     data_age_s: float = 0.0
     dropped: dict[str, int] = {}  # malformed messages counted and dropped, by kind
+    deadline_misses: int = 0  # control ticks started more than half a period late (or skipped)
 
 
 # --- ground station -> agent ---------------------------------------------------------------
@@ -266,8 +272,8 @@ class FleetCommand(_Msg, kw_only=True):
     v: int = SCHEMA_VERSION
     cmd_id: str
     kind: CommandKind
-    issued_ns: int
-    t0_ns: int | None = None  # start: the common mission epoch
+    issued_ns: StampNs
+    t0_ns: StampNs | None = None  # start: the common mission epoch
     targets: list[int] | None = None  # None = every agent
 
 
@@ -278,7 +284,7 @@ class CommandAck(_Msg, kw_only=True):
     kind: CommandKind
     ok: bool
     reason: str = ""
-    stamp_ns: int = 0
+    stamp_ns: StampNs = 0
 
 
 class DesignEdge(_Msg, kw_only=True):
@@ -294,7 +300,7 @@ class DesignRecord(_Msg, kw_only=True):
     v: int = SCHEMA_VERSION
     fleet: str
     scenario: str
-    stamp_ns: int
+    stamp_ns: StampNs
     dims: Literal[2, 3]
     positions: list[Vec]
     gain: float
@@ -320,7 +326,7 @@ class TruthVehicle(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 class TruthFrame(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """The contract of docs/design.md (plus `v`)."""
 
-    stamp_ns: int
+    stamp_ns: StampNs
     t: float | None
     vehicles: list[TruthVehicle]
     v: int = SCHEMA_VERSION
@@ -371,6 +377,8 @@ def decode(payload: bytes | bytearray | memoryview | str, kind: type[_T]) -> _T:
         msg = dec.decode(payload)
     except (msgspec.ValidationError, msgspec.DecodeError) as exc:
         raise WireError(f"bad {kind.__name__}: {exc}") from None
+    except RecursionError:  # nesting beyond the interpreter's limit inside an Any field
+        raise WireError(f"bad {kind.__name__}: JSON nested too deeply") from None
     version = getattr(msg, "v", SCHEMA_VERSION)
     if version != SCHEMA_VERSION:
         raise WireError(f"bad {kind.__name__}: schema version {version}, expected {SCHEMA_VERSION}")

@@ -51,6 +51,7 @@ __all__ = [
     "StatePublisher",
     "ReliablePublisher",
     "LatestCache",
+    "FaultInjection",
     "Inbox",
     "serve_config",
     "upload_config",
@@ -60,9 +61,12 @@ __all__ = [
     "LivelinessWatcher",
     "router_main",
     "AGENT_LEASE_MS",
+    "MAX_FUTURE_STAMP_NS",
 ]
 
 AGENT_LEASE_MS = 1000
+# Clock skew tolerated between processes; a state stamped further ahead is dropped and counted.
+MAX_FUTURE_STAMP_NS = 1_000_000_000
 _T = TypeVar("_T")
 
 # Machine-local discovery: multicast scouting on loopback. The group is Zenoh's default.
@@ -233,8 +237,35 @@ class ReliablePublisher(_Publisher):
         )
 
 
+@dataclass(frozen=True)
+class FaultInjection:
+    """Receive-side fault injection for experiments (`--fault-drop`, `--fault-delay-ms`).
+
+    drop_ratio: fraction of received samples discarded at random (seeded);
+    delay_s: each sample becomes visible only delay_s after it was received.
+    """
+
+    drop_ratio: float = 0.0
+    delay_s: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.drop_ratio < 1.0:
+            raise TransportError(f"fault drop ratio {self.drop_ratio} must be in [0, 1)")
+        if not 0.0 <= self.delay_s < 10.0:
+            raise TransportError(f"fault delay {self.delay_s} s must be in [0, 10)")
+
+    @property
+    def active(self) -> bool:
+        return self.drop_ratio > 0.0 or self.delay_s > 0.0
+
+
 class LatestCache(Generic[_T]):
-    """Latest decoded message per agent from a RingChannel; poll() drains it (never blocks)."""
+    """Latest decoded message per agent from a RingChannel; poll() drains it (never blocks).
+
+    With a FaultInjection, samples are dropped at random and/or held back by a fixed delay
+    before they count as received (the loss and delay experiments of the faults issue).
+    """
 
     def __init__(
         self,
@@ -245,7 +276,14 @@ class LatestCache(Generic[_T]):
         key_of: Callable[[Any], int] = lambda m: m.agent_id,
         capacity: int = 64,
         on_sample: Callable[[zenoh.Sample], bool] | None = None,
+        faults: FaultInjection | None = None,
     ) -> None:
+        import random
+
+        self._faults = faults if faults is not None and faults.active else None
+        self._rng = random.Random(faults.seed if faults else 0)
+        self._delayed: deque[tuple[int, zenoh.Sample]] = deque()
+        self.injected_drops = 0
         self._type = msg_type
         self._counter = counter
         self._key_of = key_of
@@ -255,11 +293,7 @@ class LatestCache(Generic[_T]):
 
     def poll(self) -> dict[int, tuple[_T, int]]:
         """Drain what arrived; return {agent id: (message, receive time ns)}."""
-        while True:
-            sample = self._sub.try_recv()
-            if sample is None:
-                break
-            recv_ns = time.time_ns()
+        for sample, recv_ns in self._arrivals():
             if self._on_sample is not None and not self._on_sample(sample):
                 continue
             try:
@@ -273,10 +307,35 @@ class LatestCache(Generic[_T]):
                 continue
             prev = self._latest.get(ident)
             stamp = getattr(msg, "stamp_ns", None)
+            if stamp is not None and stamp > recv_ns + MAX_FUTURE_STAMP_NS:
+                # A stamp from the future would pin the cache and steer extrapolation.
+                self._counter.count(self._type.__name__, f"stamp {stamp} ns is in the future")
+                continue
             if prev is not None and stamp is not None and stamp < getattr(prev[0], "stamp_ns", 0):
                 continue  # out of order: keep the newest measurement (a restart keeps stamps rising)
             self._latest[ident] = (msg, recv_ns)
         return self._latest
+
+    def _arrivals(self) -> list[tuple[zenoh.Sample, int]]:
+        now = time.time_ns()
+        fresh = []
+        while True:
+            sample = self._sub.try_recv()
+            if sample is None:
+                break
+            fresh.append(sample)
+        if self._faults is None:
+            return [(smp, now) for smp in fresh]
+        for smp in fresh:
+            if self._faults.drop_ratio and self._rng.random() < self._faults.drop_ratio:
+                self.injected_drops += 1
+                continue
+            self._delayed.append((now + int(self._faults.delay_s * 1e9), smp))
+        due = []
+        while self._delayed and self._delayed[0][0] <= now:
+            visible_ns, smp = self._delayed.popleft()
+            due.append((smp, visible_ns))
+        return due
 
     def forget(self, ident: int) -> None:
         self._latest.pop(ident, None)
@@ -519,9 +578,11 @@ def router_main(argv: list[str]) -> int:
     parser.add_argument("--zenoh-config", metavar="FILE", default=os.environ.get("ZENOH_CONFIG"))
     parser.add_argument("--no-scouting", action="store_true")
     args = parser.parse_args(argv)
+    # A config file keeps its own endpoints unless --listen is given.
+    default_listen = [] if args.zenoh_config else ["tcp/0.0.0.0:7447"]
     opts = ZenohOptions(
         mode="router",
-        listen=tuple(args.listen or ["tcp/0.0.0.0:7447"]),
+        listen=tuple(args.listen or default_listen),
         config_file=args.zenoh_config,
         scouting=not args.no_scouting,
     )
@@ -529,6 +590,7 @@ def router_main(argv: list[str]) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     with open_session(opts) as session:
-        print(f"swarm router {session.zid()} listening on {', '.join(opts.listen)}", flush=True)
+        where = ", ".join(opts.listen) or f"the endpoints of {opts.config_file}"
+        print(f"swarm router {session.zid()} listening on {where}", flush=True)
         stop.wait()
     return 0

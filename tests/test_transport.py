@@ -6,6 +6,7 @@ import os
 import signal
 import time
 
+import msgspec
 import pytest
 from conftest import PY, REPO, free_port_base, new_fleet, wait_for
 
@@ -154,14 +155,17 @@ def test_malformed_payloads_are_counted_and_dropped(session, fleet):
             other.put(keys.agent_state(fleet, 2), payload)
             other.put(keys.fleet_cmd(fleet), payload)
             other.put(keys.agent_ack(fleet, 1), payload)
-        # a state claiming to be agent 2 on agent 3's key is refused too
+        # a state claiming to be agent 2 on agent 3's key is refused too, and so is a state
+        # stamped in the future (it would pin the cache and steer extrapolation)
         other.put(keys.agent_state(fleet, 3), encode(good))
+        future = msgspec.structs.replace(good, stamp_ns=time.time_ns() + 10**12)
+        other.put(keys.agent_state(fleet, 2), encode(future))
         other.put(keys.agent_state(fleet, 2), encode(good))
         wait_for(lambda: cache.poll().get(2), 5, "the good state after the garbage")
     n = len(garbage)
     wait_for(lambda: counter.counts.get("FleetCommand", 0) >= 2 * n, 5, "commands counted")
     wait_for(lambda: watcher_counter.total >= n, 5, "acks counted")
-    assert counter.counts["AgentState"] == n + 1
+    assert counter.counts["AgentState"] == n + 2
     assert set(cache.poll()) == {2}
     assert inbox.drain() == [] and listener.drain() == [] and acks.drain() == []
 
