@@ -13,7 +13,7 @@ is irrelevant at formation scale.
 `geodetic_difference_ned(a, b)` defaults to the midpoint of a and b as the reference: the result
 is then exactly antisymmetric (diff(a, b) == -diff(b, a), bit for bit), so two agents of an edge
 measure opposite vectors, as distance-based formation control assumes. Passing the plant's world
-origin as `reference` reproduces differences of world NED positions exactly.
+origin as `reference` reproduces differences of world NED positions (to float rounding).
 
 Angles in degrees (lat_deg, lon_deg), altitudes in metres above mean sea level (alt_m).
 """

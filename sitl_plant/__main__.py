@@ -1,0 +1,156 @@
+"""`swarm-plant` / `python -m sitl_plant`: N simulated PX4 vehicles over UDP MAVLink.
+
+    swarm-plant --vehicles 4 --fleet demo                       # PX4 default ports
+    swarm-plant --vehicles 4 --fleet demo --scenario scenarios/paper_square.toml --no-zenoh
+
+Logs go to stderr. Lines `PLANT_READY {json}` (once, when every port is bound) and
+`PLANT_STATUS {json}` (every --status-interval-s, on SIGUSR1 and on exit) carry machine-readable
+state: counters of bad datagrams, refused setpoints, signature failures and more.
+SIGINT/SIGTERM stop the plant cleanly (exit code 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+
+from sitl_plant.plant import READY_TAG, Plant, PlantConfig
+from swarm.errors import SwarmError
+from swarm.geo import Geodetic
+
+__all__ = ["main", "build_parser", "config_from_args"]
+
+_log = logging.getLogger("sitl_plant")
+
+
+def _origin(text: str) -> Geodetic:
+    try:
+        lat, lon, alt = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--origin {text!r}: expected LAT,LON,ALT") from None
+    if not (-90 < lat < 90 and -180 <= lon <= 180):
+        raise argparse.ArgumentTypeError(f"--origin {text!r}: latitude or longitude out of range")
+    return Geodetic(lat, lon, alt)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from swarm.transport import add_zenoh_args
+
+    p = argparse.ArgumentParser(
+        prog="swarm-plant",
+        description="SITL kinematic plant: N PX4-like vehicles over UDP MAVLink, truth on Zenoh.",
+    )
+    p.add_argument("--vehicles", type=int, default=None, help="number of vehicles (default: the scenario's)")
+    p.add_argument("--fleet", default="default", help="fleet name (Zenoh keys swarm/<fleet>/...)")
+    p.add_argument("--scenario", default=None, metavar="FILE", help="initial positions/headings from [initial]")
+    p.add_argument("--rate-hz", type=float, default=250.0, help="integration rate (default 250)")
+    p.add_argument("--telemetry-hz", type=float, default=50.0, help="position/attitude telemetry rate (default 50)")
+    p.add_argument("--tau-s", type=float, default=0.0, help="first-order velocity time constant (0: ideal)")
+    p.add_argument("--max-speed-m-s", type=float, default=0.0, help="speed limit (0: none)")
+    p.add_argument("--offboard-loss-s", type=float, default=0.5, help="setpoint loss time before HOLD (COM_OF_LOSS_T)")
+    p.add_argument("--host", default="127.0.0.1", help="destination host of agents and ground station")
+    p.add_argument("--bind", default="0.0.0.0", help="address the vehicle ports bind to")
+    p.add_argument("--agent-port-base", type=int, default=14540, help="vehicle i sends to this + i - 1")
+    p.add_argument("--plant-port-base", type=int, default=14580, help="vehicle i listens on this + i - 1")
+    p.add_argument("--gcs-port", type=int, default=14550, help="ground station port for the whole swarm (0: off)")
+    p.add_argument(
+        "--mavlink-key",
+        default=None,
+        metavar="PATH",
+        help="MAVLink 2 signing: a key file (all vehicles), a directory of vehicle_<id>.key files, "
+        "or a path with {id}; 32 raw bytes or 64 hex digits per file",
+    )
+    p.add_argument("--seed", type=int, default=0, help="random headings of the default grid")
+    p.add_argument("--grid-spacing-m", type=float, default=5.0, help="spacing of the default grid")
+    p.add_argument(
+        "--origin",
+        type=_origin,
+        default=Geodetic(47.397742, 8.545594, 488.0),
+        metavar="LAT,LON,ALT",
+        help="geodetic world origin (default: PX4 SITL's 47.397742,8.545594,488.0)",
+    )
+    p.add_argument("--status-interval-s", type=float, default=10.0, help="period of PLANT_STATUS lines (0: only on SIGUSR1/exit)")
+    p.add_argument("--no-bundle", action="store_true", help="one MAVLink packet per UDP datagram")
+    p.add_argument("--no-zenoh", action="store_true", help="no truth publication, no fleet commands")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_zenoh_args(p)
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> PlantConfig:
+    from swarm.transport import ZenohOptions
+
+    vehicles = args.vehicles
+    if vehicles is None:
+        if args.scenario is None:
+            raise SwarmError("--vehicles is required without --scenario")
+        from sitl_plant.plant import _scenario_agent_count
+
+        vehicles = _scenario_agent_count(args.scenario)
+    return PlantConfig(
+        vehicles=vehicles,
+        fleet=args.fleet,
+        scenario=args.scenario,
+        rate_hz=args.rate_hz,
+        telemetry_hz=args.telemetry_hz,
+        tau_s=args.tau_s,
+        max_speed_m_s=args.max_speed_m_s,
+        offboard_loss_s=args.offboard_loss_s,
+        host=args.host,
+        bind=args.bind,
+        agent_port_base=args.agent_port_base,
+        plant_port_base=args.plant_port_base,
+        gcs_port=args.gcs_port,
+        mavlink_key=args.mavlink_key,
+        seed=args.seed,
+        grid_spacing_m=args.grid_spacing_m,
+        origin=args.origin,
+        zenoh=None if args.no_zenoh else ZenohOptions.from_args(args),
+        status_interval_s=args.status_interval_s,
+        bundle=not args.no_bundle,
+    )
+
+
+def run(cfg: PlantConfig) -> int:
+    """Open, announce, simulate until SIGINT/SIGTERM, close; returns the exit code."""
+    plant = Plant(cfg)
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, lambda *_: plant.stop())
+    previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, lambda *_: plant.request_status())
+    try:
+        with plant:
+            plant.declare_alive()
+            _log.info("%s %s", READY_TAG, json.dumps(plant.ready_info()))
+            try:
+                plant.run()
+            finally:
+                plant.log_status()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    logging.basicConfig(
+        level=getattr(logging, args.log_level),
+        format="%(asctime)s sitl_plant %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+    # A CPU-busy loop in this thread delays Zenoh's Python callbacks (the command inbox);
+    # a short switch interval keeps that small.
+    sys.setswitchinterval(0.001)
+    try:
+        return run(config_from_args(args))
+    except SwarmError as exc:
+        print(f"swarm-plant: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

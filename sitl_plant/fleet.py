@@ -1,0 +1,663 @@
+"""The simulated vehicles: vectorized kinematics and a PX4-like autopilot for each vehicle.
+
+Pure logic without I/O: every call takes the time (`now_ns`, from the plant's Clock), so tests
+drive it with a ManualClock. Positions are kept in the world NED frame (metres, origin at the
+geodetic world origin, ground level); each vehicle's home is its initial ground position, and
+its LOCAL_POSITION_NED is relative to that home, as on PX4. Homes are snapped (by < 1 cm) onto
+the 1e-7 degree grid of HOME_POSITION, so that message is exact.
+
+Kinematics, per integration step dt (all vehicles at once):
+    v_cmd  = mode-dependent command (offboard setpoint, climb, descent, or 0), speed-limited
+    v      = v_cmd + (v - v_cmd) exp(-dt/tau)            (tau = 0: v = v_cmd)
+    p     += v_cmd dt + (v_old - v_cmd) tau (1 - exp(-dt/tau))    (exact for a constant v_cmd)
+so with tau = 0 it is the single integrator p' = v of the paper, integrated exactly.
+
+Autopilot behaviour follows PX4 conventions: custom_mode = main << 16 | sub << 24; offboard
+needs a setpoint stream before the switch and falls back to hold (AUTO LOITER) when setpoints
+stop for COM_OF_LOSS_T; takeoff climbs at MPC_TKO_SPEED to MIS_TAKEOFF_ALT (or the AMSL altitude
+of the command) then holds; land descends at MPC_LAND_SPEED and disarms COM_DISARM_LAND after
+touchdown.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass, field
+from enum import IntEnum
+from typing import Any
+
+import numpy as np
+
+from swarm.clock import NS_PER_S
+from swarm.geo import Geodetic, geodetic_to_ned, ned_to_geodetic
+
+__all__ = [
+    "Mode",
+    "PX4_MODES",
+    "custom_mode_of",
+    "FleetParams",
+    "CommandIn",
+    "Reply",
+    "Fleet",
+    "PARAM_NAMES",
+    "MAV_RESULT",
+    "SETPOINT_MASKS",
+]
+
+# --- MAVLink constants used here (values from the common dialect) ---------------------------
+MAV_RESULT = {
+    "ACCEPTED": 0,
+    "TEMPORARILY_REJECTED": 1,
+    "DENIED": 2,
+    "UNSUPPORTED": 3,
+    "FAILED": 4,
+}
+MAV_FRAME_LOCAL_NED = 1
+MAV_FRAME_BODY_NED = 8
+CMD_NAV_LAND = 21
+CMD_NAV_TAKEOFF = 22
+CMD_DO_SET_MODE = 176
+CMD_COMPONENT_ARM_DISARM = 400
+CMD_SET_MESSAGE_INTERVAL = 511
+CMD_REQUEST_MESSAGE = 512
+CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
+FORCE_MAGIC = 21196  # param2 of ARM_DISARM: force (disarm in air)
+MODE_FLAG_CUSTOM = 1
+LANDED_ON_GROUND = 1
+LANDED_IN_AIR = 2
+LANDED_TAKEOFF = 3
+LANDED_LANDING = 4
+
+# POSITION_TARGET_TYPEMASK: bits set = ignore.
+_IGNORE_POS = 0x007
+_IGNORE_VEL = 0x038
+_IGNORE_ACC = 0x1C0
+_FORCE = 0x200
+_IGNORE_YAW = 0x400
+_IGNORE_YAW_RATE = 0x800
+# Velocity setpoints: position and acceleration ignored, velocity used; yaw and yaw rate each
+# optional; the force bit is meaningless once acceleration is ignored. This covers 3527
+# (velocity only), 1479 (velocity + yaw rate, MAVSDK set_velocity_body), 2503 (velocity + yaw,
+# MAVSDK set_velocity_ned) and 455 (velocity + yaw + yaw rate; yaw wins, as on PX4).
+SETPOINT_MASKS = frozenset(
+    _IGNORE_POS | _IGNORE_ACC | force | yaw
+    for force in (0, _FORCE)
+    for yaw in (0, _IGNORE_YAW, _IGNORE_YAW_RATE, _IGNORE_YAW | _IGNORE_YAW_RATE)
+)
+
+
+class Mode(IntEnum):
+    HOLD = 0  # AUTO LOITER: the failsafe and default mode
+    OFFBOARD = 1
+    TAKEOFF = 2
+    LAND = 3
+    POSCTL = 4  # without sticks it holds like LOITER
+
+
+# (main mode, sub mode) of the PX4 custom mode.
+PX4_MODES: dict[Mode, tuple[int, int]] = {
+    Mode.HOLD: (4, 3),
+    Mode.OFFBOARD: (6, 0),
+    Mode.TAKEOFF: (4, 2),
+    Mode.LAND: (4, 6),
+    Mode.POSCTL: (3, 0),
+}
+_MODE_OF_MAIN_SUB = {v: k for k, v in PX4_MODES.items()}
+# HEARTBEAT base_mode flags besides custom/armed, as PX4 reports them per mode.
+_BASE_FLAGS = {
+    Mode.HOLD: 4 | 8 | 16,  # auto | guided | stabilize
+    Mode.TAKEOFF: 4 | 8 | 16,
+    Mode.LAND: 4 | 8 | 16,
+    Mode.OFFBOARD: 4 | 8 | 16,
+    Mode.POSCTL: 64 | 16 | 8,  # manual input | stabilize | guided
+}
+
+
+def custom_mode_of(mode: Mode) -> int:
+    main, sub = PX4_MODES[mode]
+    return (main << 16) | (sub << 24)
+
+
+# --- parameters ---------------------------------------------------------------------------
+_REAL32 = 9
+_INT32 = 6
+
+
+@dataclass(frozen=True)
+class FleetParams:
+    """Plant-wide settings (per-vehicle copies live in the parameter tables)."""
+
+    tau_s: float = 0.0
+    max_speed_m_s: float = 0.0  # 0: no limit
+    offboard_loss_s: float = 0.5
+    takeoff_alt_m: float = 2.5
+    takeoff_speed_m_s: float = 1.5
+    land_speed_m_s: float = 0.7
+    yaw_rate_max_deg_s: float = 45.0
+    disarm_after_land_s: float = 2.0
+    origin: Geodetic = Geodetic(47.397742, 8.545594, 488.0)  # PX4 SITL's default home
+
+
+def _param_table(p: FleetParams, sysid: int) -> dict[str, tuple[int, float]]:
+    # (type, value). PX4 names; MPC_XY_VEL_MAX is PX4's default 12 m/s when no limit is set.
+    return {
+        "MIS_TAKEOFF_ALT": (_REAL32, p.takeoff_alt_m),
+        "COM_OF_LOSS_T": (_REAL32, p.offboard_loss_s),
+        "MPC_XY_VEL_MAX": (_REAL32, p.max_speed_m_s if p.max_speed_m_s > 0 else 12.0),
+        "MPC_TKO_SPEED": (_REAL32, p.takeoff_speed_m_s),
+        "MPC_LAND_SPEED": (_REAL32, p.land_speed_m_s),
+        "MPC_YAWRAUTO_MAX": (_REAL32, p.yaw_rate_max_deg_s),
+        "COM_DISARM_LAND": (_REAL32, p.disarm_after_land_s),
+        "COM_OBL_RC_ACT": (_INT32, 5),  # 5 = hold, what this plant does on offboard loss
+        "MAV_SYS_ID": (_INT32, sysid),
+        "MAV_COMP_ID": (_INT32, 1),
+        "MAV_TYPE": (_INT32, 2),
+        "SYS_AUTOSTART": (_INT32, 10015),
+    }
+
+
+PARAM_NAMES = tuple(_param_table(FleetParams(), 1))
+
+
+def _param_wire_value(ptype: int, value: float) -> float:
+    # PX4 encodes integer parameters bytewise in the float field.
+    if ptype == _INT32:
+        return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+    return float(value)
+
+
+def _param_from_wire(ptype: int, wire_value: float) -> float:
+    if ptype == _INT32:
+        return float(struct.unpack("<i", struct.pack("<f", wire_value))[0])
+    return float(wire_value)
+
+
+# --- inputs and outputs ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CommandIn:
+    """A COMMAND_LONG or COMMAND_INT, normalised (x, y of COMMAND_INT as params 5 and 6)."""
+
+    command: int
+    params: tuple[float, float, float, float, float, float, float]
+    target_system: int
+    target_component: int
+    source_system: int
+    source_component: int
+    is_int: bool = False
+
+
+@dataclass
+class Reply:
+    """What the autopilot answers: messages (name, fields) to send back to the requester."""
+
+    messages: list[tuple[str, dict[str, Any]]] = field(default_factory=list)
+
+
+def _snap_to_mavlink_grid(origin: Geodetic, ground_ned_m: np.ndarray) -> np.ndarray:
+    """Move each home (by < 1 cm) onto the 1e-7 degree / 1 mm grid of HOME_POSITION.
+
+    Then HOME_POSITION is exact, and a client that places LOCAL_POSITION_NED (float metres) on
+    its home gets its geodetic position without the ~1 cm quantization of GLOBAL_POSITION_INT.
+    """
+    g = ned_to_geodetic(origin, ground_ned_m)
+    lat = np.rint(np.atleast_1d(g.lat_deg) * 1e7) / 1e7
+    lon = np.rint(np.atleast_1d(g.lon_deg) * 1e7) / 1e7
+    alt = np.rint(np.atleast_1d(g.alt_m) * 1e3) / 1e3
+    return geodetic_to_ned(origin, lat, lon, alt).reshape(-1, 3)
+
+
+def _wrap_pi(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+class Fleet:
+    """State and autopilot of N vehicles (system ids 1..N, index = id - 1)."""
+
+    def __init__(
+        self,
+        ground_ned_m: np.ndarray,
+        headings_rad: np.ndarray,
+        params: FleetParams,
+        boot_ns: int,
+    ) -> None:
+        ground = _snap_to_mavlink_grid(params.origin, np.asarray(ground_ned_m, dtype=float).reshape(-1, 3))
+        n = ground.shape[0]
+        self.n = n
+        self.params = params
+        self.boot_ns = boot_ns
+        self.home_ned = ground.copy()
+        self.pos = ground.copy()
+        self.vel = np.zeros((n, 3))
+        self.yaw = _wrap_pi(np.asarray(headings_rad, dtype=float).reshape(n))
+        self.yaw_rate = np.zeros(n)
+        self.armed = np.zeros(n, dtype=bool)
+        self.mode = np.full(n, int(Mode.HOLD), dtype=np.int64)
+        self.sp_vel = np.zeros((n, 3))
+        self.sp_yaw = np.full(n, np.nan)
+        self.sp_yaw_rate = np.zeros(n)
+        self.sp_ns = np.full(n, np.iinfo(np.int64).min // 2, dtype=np.int64)
+        self.takeoff_alt = np.zeros(n)  # target altitude above home during TAKEOFF
+        self.touchdown_ns = np.full(n, -1, dtype=np.int64)
+        self.params_table = [_param_table(params, i + 1) for i in range(n)]
+        self.loss_ns = np.full(n, int(params.offboard_loss_s * NS_PER_S), dtype=np.int64)
+        self.takeoff_alt_param = np.full(n, params.takeoff_alt_m)
+        self.max_speed = np.full(n, params.max_speed_m_s)
+        home_geo = ned_to_geodetic(params.origin, self.home_ned)
+        self.home_geo = Geodetic(
+            np.atleast_1d(home_geo.lat_deg), np.atleast_1d(home_geo.lon_deg), np.atleast_1d(home_geo.alt_m)
+        )
+        self.counters: dict[str, int] = {}
+        self.events: list[str] = []  # human-readable transitions, drained by the plant's log
+
+    # --- helpers -------------------------------------------------------------------------
+    def _count(self, what: str, k: int = 1) -> None:
+        self.counters[what] = self.counters.get(what, 0) + k
+
+    def _event(self, i: int, text: str) -> None:
+        self.events.append(f"vehicle {i + 1}: {text}")
+
+    def altitude_m(self) -> np.ndarray:
+        """Height above home (m, up positive) of every vehicle."""
+        return self.home_ned[:, 2] - self.pos[:, 2]
+
+    def time_boot_ms(self, now_ns: int) -> int:
+        return ((now_ns - self.boot_ns) // 1_000_000) & 0xFFFFFFFF
+
+    def landed_state(self) -> np.ndarray:
+        alt = self.altitude_m()
+        state = np.full(self.n, LANDED_ON_GROUND, dtype=np.int64)
+        airborne = self.armed & (alt > 0.05)
+        state[airborne] = LANDED_IN_AIR
+        state[airborne & (self.mode == Mode.TAKEOFF)] = LANDED_TAKEOFF
+        state[airborne & (self.mode == Mode.LAND)] = LANDED_LANDING
+        return state
+
+    # --- kinematics ----------------------------------------------------------------------
+    def step(self, dt_s: float) -> None:
+        """Integrate every vehicle over dt_s from its current command."""
+        armed = self.armed
+        mode = self.mode
+        vcmd = np.zeros((self.n, 3))
+        offboard = armed & (mode == Mode.OFFBOARD)
+        vcmd[offboard] = self.sp_vel[offboard]
+        alt = self.altitude_m()
+        takeoff = armed & (mode == Mode.TAKEOFF)
+        if takeoff.any():
+            # Climb at the takeoff speed without overshooting the target altitude.
+            remaining = np.maximum(self.takeoff_alt[takeoff] - alt[takeoff], 0.0)
+            vcmd[takeoff, 2] = -np.minimum(self.params.takeoff_speed_m_s, remaining / dt_s)
+        land = armed & (mode == Mode.LAND)
+        if land.any():
+            vcmd[land, 2] = np.minimum(self.params.land_speed_m_s, np.maximum(alt[land], 0.0) / dt_s)
+        limited = self.max_speed > 0
+        if limited.any():
+            speed = np.linalg.norm(vcmd, axis=1)
+            over = limited & (speed > self.max_speed)
+            if over.any():
+                vcmd[over] *= (self.max_speed[over] / speed[over])[:, None]
+        tau = self.params.tau_s
+        if tau > 0:
+            decay = math.exp(-dt_s / tau)
+            self.pos += vcmd * dt_s + (self.vel - vcmd) * (tau * (1.0 - decay))
+            self.vel = vcmd + (self.vel - vcmd) * decay
+        else:
+            self.pos += vcmd * dt_s
+            self.vel = vcmd
+        # The ground stops descents; a disarmed vehicle sits still on it.
+        below = self.pos[:, 2] > self.home_ned[:, 2]
+        if below.any():
+            self.pos[below, 2] = self.home_ned[below, 2]
+            self.vel[below, 2] = np.minimum(self.vel[below, 2], 0.0)
+        disarmed = ~armed
+        self.vel[disarmed] = 0.0
+        # Yaw: offboard yaw setpoints slew at the auto yaw rate; yaw-rate setpoints apply as is.
+        rate = np.zeros(self.n)
+        if offboard.any():
+            target = self.sp_yaw
+            has_target = offboard & np.isfinite(target)
+            rate[offboard] = self.sp_yaw_rate[offboard]
+            if has_target.any():
+                max_rate = math.radians(self.params.yaw_rate_max_deg_s)
+                err = _wrap_pi(target[has_target] - self.yaw[has_target])
+                rate[has_target] = np.clip(err / dt_s, -max_rate, max_rate)
+        self.yaw_rate = rate
+        self.yaw = _wrap_pi(self.yaw + rate * dt_s)
+
+    def supervise(self, now_ns: int) -> list[int]:
+        """Mode transitions driven by time and state: offboard loss, takeoff done, landing.
+
+        Returns the indices of the vehicles whose mode or arming changed.
+        """
+        changed: list[int] = []
+        offboard = self.mode == Mode.OFFBOARD
+        if offboard.any():
+            lost = offboard & (now_ns - self.sp_ns > self.loss_ns)
+            for i in np.flatnonzero(lost):
+                self.mode[i] = Mode.HOLD
+                changed.append(int(i))
+                self._count("offboard_loss")
+                self._event(int(i), "offboard setpoints lost: HOLD (failsafe)")
+        alt = self.altitude_m()
+        takeoff = self.mode == Mode.TAKEOFF
+        if takeoff.any():
+            done = takeoff & self.armed & (alt >= self.takeoff_alt - 1e-3)
+            for i in np.flatnonzero(done):
+                self.mode[i] = Mode.HOLD
+                changed.append(int(i))
+                self._event(int(i), f"takeoff complete at {alt[i]:.2f} m: HOLD")
+        land = (self.mode == Mode.LAND) & self.armed
+        if not land.any():
+            return changed
+        on_ground = land & (alt <= 1e-3)
+        for i in np.flatnonzero(on_ground & (self.touchdown_ns < 0)):
+            self.touchdown_ns[i] = now_ns
+            self._event(int(i), "touchdown")
+        wait_ns = int(self.params.disarm_after_land_s * NS_PER_S)
+        due = on_ground & (self.touchdown_ns >= 0) & (now_ns - self.touchdown_ns >= wait_ns)
+        for i in np.flatnonzero(due):
+            self.armed[i] = False
+            self.touchdown_ns[i] = -1
+            changed.append(int(i))
+            self._event(int(i), "landed: disarmed")
+        self.touchdown_ns[land & ~on_ground] = -1
+        return changed
+
+    # --- setpoints ------------------------------------------------------------------------
+    def handle_setpoint(self, i: int, f: dict[str, Any], now_ns: int) -> str:
+        """SET_POSITION_TARGET_LOCAL_NED for vehicle index i: '' if accepted, else the reason.
+
+        A valid setpoint is stored and refreshes the stream whatever the mode (so a client can
+        stream before switching to OFFBOARD, as PX4 requires); it moves the vehicle only when
+        armed in OFFBOARD.
+        """
+        if f["target_system"] != i + 1 or f["target_component"] not in (0, 1):
+            return "wrong_target"
+        frame = f["coordinate_frame"]
+        if frame not in (MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_NED):
+            return "frame"
+        mask = f["type_mask"]
+        if mask not in SETPOINT_MASKS:
+            return "type_mask"
+        vx, vy, vz = f["vx"], f["vy"], f["vz"]
+        use_yaw = not mask & _IGNORE_YAW
+        use_rate = not mask & _IGNORE_YAW_RATE
+        values = [vx, vy, vz] + ([f["yaw"]] if use_yaw else []) + ([f["yaw_rate"]] if use_rate else [])
+        if not all(math.isfinite(v) for v in values):
+            return "nonfinite"
+        if frame == MAV_FRAME_BODY_NED:
+            # Body frame rotates by yaw only (PX4 converts at reception).
+            c = math.cos(self.yaw[i])
+            s = math.sin(self.yaw[i])
+            vx, vy = c * vx - s * vy, s * vx + c * vy
+        self.sp_vel[i] = (vx, vy, vz)
+        self.sp_yaw[i] = f["yaw"] if use_yaw else math.nan
+        self.sp_yaw_rate[i] = f["yaw_rate"] if use_rate and not use_yaw else 0.0
+        self.sp_ns[i] = now_ns
+        return ""
+
+    def setpoint_fresh(self, i: int, now_ns: int) -> bool:
+        return now_ns - int(self.sp_ns[i]) <= int(self.loss_ns[i])
+
+    # --- commands -------------------------------------------------------------------------
+    def handle_command(self, i: int, cmd: CommandIn, now_ns: int) -> tuple[int, Reply]:
+        """Execute a command for vehicle index i; returns (MAV_RESULT, extra replies)."""
+        reply = Reply()
+        c = cmd.command
+        p = cmd.params
+        if c == CMD_COMPONENT_ARM_DISARM:
+            result = self._arm_disarm(i, p[0], p[1])
+        elif c == CMD_DO_SET_MODE:
+            result = self._set_mode(i, p[0], p[1], p[2], now_ns)
+        elif c == CMD_NAV_TAKEOFF:
+            result = self._takeoff(i, p[6])
+        elif c == CMD_NAV_LAND:
+            result = self._enter(i, Mode.LAND)
+        elif c == CMD_SET_MESSAGE_INTERVAL:
+            result = MAV_RESULT["ACCEPTED"]  # rates are fixed; the request is acknowledged
+        elif c == CMD_REQUEST_MESSAGE:
+            msg = self.message_on_request(i, int(p[0]), now_ns)
+            if msg is None:
+                result = MAV_RESULT["UNSUPPORTED"]
+            else:
+                result = MAV_RESULT["ACCEPTED"]
+                reply.messages.append(msg)
+        elif c == CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            result = MAV_RESULT["ACCEPTED"]
+            reply.messages.append(self.autopilot_version(i))
+        else:
+            result = MAV_RESULT["UNSUPPORTED"]
+        return result, reply
+
+    def _arm_disarm(self, i: int, p1: float, p2: float) -> int:
+        if p1 == 1.0:
+            if not self.armed[i]:
+                self.armed[i] = True
+                self.touchdown_ns[i] = -1
+                self._event(i, "armed")
+            return MAV_RESULT["ACCEPTED"]
+        if p1 != 0.0:
+            return MAV_RESULT["DENIED"]
+        if not self.armed[i]:
+            return MAV_RESULT["ACCEPTED"]
+        in_air = self.altitude_m()[i] > 0.1
+        if in_air and int(p2) != FORCE_MAGIC:
+            return MAV_RESULT["DENIED"]
+        self.armed[i] = False
+        if in_air:  # forced disarm in the air: it falls
+            self.pos[i, 2] = self.home_ned[i, 2]
+            self._event(i, "force-disarmed in the air: dropped to the ground")
+        else:
+            self._event(i, "disarmed")
+        self.vel[i] = 0.0
+        return MAV_RESULT["ACCEPTED"]
+
+    def _set_mode(self, i: int, base: float, main: float, sub: float, now_ns: int) -> int:
+        if not math.isfinite(base) or not int(base) & MODE_FLAG_CUSTOM:
+            return MAV_RESULT["UNSUPPORTED"]
+        if not (math.isfinite(main) and math.isfinite(sub)):
+            return MAV_RESULT["DENIED"]
+        main_i, sub_i = int(main), int(sub)
+        if main_i in (3, 6):  # POSCTL and OFFBOARD have no sub modes
+            sub_i = 0
+        mode = _MODE_OF_MAIN_SUB.get((main_i, sub_i))
+        if mode is None:
+            return MAV_RESULT["UNSUPPORTED"]
+        if mode == Mode.OFFBOARD and self.mode[i] != Mode.OFFBOARD and not self.setpoint_fresh(i, now_ns):
+            self._count("offboard_rejected")
+            return MAV_RESULT["TEMPORARILY_REJECTED"]
+        if mode == Mode.TAKEOFF:
+            return self._takeoff(i, math.nan)
+        return self._enter(i, mode)
+
+    def _enter(self, i: int, mode: Mode) -> int:
+        if self.mode[i] != mode:
+            self.mode[i] = mode
+            self._event(i, f"mode {mode.name}")
+        return MAV_RESULT["ACCEPTED"]
+
+    def _takeoff(self, i: int, alt_amsl_m: float) -> int:
+        if not self.armed[i]:
+            return MAV_RESULT["TEMPORARILY_REJECTED"]
+        home_amsl = float(self.home_geo.alt_m[i])
+        # PX4: param7 is an AMSL altitude; NaN (or one not above home) means MIS_TAKEOFF_ALT.
+        if math.isfinite(alt_amsl_m) and alt_amsl_m > home_amsl + 0.5:
+            target = alt_amsl_m - home_amsl
+        else:
+            target = float(self.takeoff_alt_param[i])
+        self.takeoff_alt[i] = target
+        if self.altitude_m()[i] >= target - 1e-3:
+            return self._enter(i, Mode.HOLD)
+        return self._enter(i, Mode.TAKEOFF)
+
+    # --- parameters -----------------------------------------------------------------------
+    def param_value(self, i: int, name: str) -> tuple[str, dict[str, Any]] | None:
+        table = self.params_table[i]
+        entry = table.get(name)
+        if entry is None:
+            return None
+        ptype, value = entry
+        return (
+            "PARAM_VALUE",
+            {
+                "param_id": name.encode(),
+                "param_value": _param_wire_value(ptype, value),
+                "param_type": ptype,
+                "param_count": len(table),
+                "param_index": PARAM_NAMES.index(name),
+            },
+        )
+
+    def param_by_index(self, i: int, index: int) -> tuple[str, dict[str, Any]] | None:
+        if 0 <= index < len(PARAM_NAMES):
+            return self.param_value(i, PARAM_NAMES[index])
+        return None
+
+    def param_set(self, i: int, name: str, wire_value: float) -> tuple[str, dict[str, Any]] | None:
+        table = self.params_table[i]
+        entry = table.get(name)
+        if entry is None:
+            return None
+        ptype = entry[0]
+        value = _param_from_wire(ptype, wire_value)
+        if not math.isfinite(value):
+            return self.param_value(i, name)  # refused: echo the value in force
+        if name in ("MAV_SYS_ID", "MAV_COMP_ID", "MAV_TYPE", "SYS_AUTOSTART", "COM_OBL_RC_ACT"):
+            return self.param_value(i, name)  # read-only here
+        table[name] = (ptype, value)
+        if name == "MIS_TAKEOFF_ALT":
+            self.takeoff_alt_param[i] = value
+        elif name == "COM_OF_LOSS_T":
+            self.loss_ns[i] = int(max(value, 0.0) * NS_PER_S)
+        elif name == "MPC_XY_VEL_MAX" and self.params.max_speed_m_s > 0:
+            self.max_speed[i] = max(value, 0.0)
+        return self.param_value(i, name)
+
+    # --- telemetry content ---------------------------------------------------------------
+    def heartbeat(self, i: int) -> tuple[str, dict[str, Any]]:
+        mode = Mode(int(self.mode[i]))
+        armed = bool(self.armed[i])
+        return (
+            "HEARTBEAT",
+            {
+                "type": 2,  # MAV_TYPE_QUADROTOR
+                "autopilot": 12,  # MAV_AUTOPILOT_PX4
+                "base_mode": MODE_FLAG_CUSTOM | _BASE_FLAGS[mode] | (128 if armed else 0),
+                "custom_mode": custom_mode_of(mode),
+                "system_status": 4 if armed else 3,  # ACTIVE / STANDBY
+                "mavlink_version": 3,
+            },
+        )
+
+    def autopilot_version(self, i: int) -> tuple[str, dict[str, Any]]:
+        capabilities = (
+            0x0008  # COMMAND_INT
+            | 0x0080  # SET_POSITION_TARGET_LOCAL_NED
+            | 0x1000  # PARAM_ENCODE_BYTEWISE
+            | 0x2000  # MAVLINK2
+        )
+        return (
+            "AUTOPILOT_VERSION",
+            {
+                "capabilities": capabilities,
+                "flight_sw_version": (1 << 24) | (14 << 16) | (0 << 8) | 255,  # 1.14.0 official
+                "middleware_sw_version": 0,
+                "os_sw_version": 0,
+                "board_version": 0,
+                "vendor_id": 0,
+                "product_id": 0,
+                "uid": 0x5357_0000_0000_0000 | (i + 1),  # "SW" + vehicle id: unique per vehicle
+            },
+        )
+
+    def home_position(self, i: int, now_ns: int) -> tuple[str, dict[str, Any]]:
+        return (
+            "HOME_POSITION",
+            {
+                "latitude": int(round(self.home_geo.lat_deg[i] * 1e7)),
+                "longitude": int(round(self.home_geo.lon_deg[i] * 1e7)),
+                "altitude": int(round(self.home_geo.alt_m[i] * 1000.0)),
+                "x": 0.0,
+                "y": 0.0,
+                "z": 0.0,
+                "q": (1.0, 0.0, 0.0, 0.0),
+                "approach_x": 0.0,
+                "approach_y": 0.0,
+                "approach_z": 0.0,
+                "time_usec": (now_ns - self.boot_ns) // 1000,
+            },
+        )
+
+    def message_on_request(self, i: int, msgid: int, now_ns: int) -> tuple[str, dict[str, Any]] | None:
+        """A message produced on MAV_CMD_REQUEST_MESSAGE, or None if this plant has none."""
+        if msgid == 148:
+            return self.autopilot_version(i)
+        if msgid == 242:
+            return self.home_position(i, now_ns)
+        if msgid == 0:
+            return self.heartbeat(i)
+        slow = {m[0]: m for m in self.slow_messages(i, now_ns)}
+        by_id = {1: "SYS_STATUS", 245: "EXTENDED_SYS_STATE", 24: "GPS_RAW_INT", 147: "BATTERY_STATUS"}
+        name = by_id.get(msgid)
+        return slow.get(name) if name else None
+
+    def slow_messages(self, i: int, now_ns: int) -> list[tuple[str, dict[str, Any]]]:
+        """The 1 Hz status messages MAVSDK and ground stations look at for health."""
+        sensors = (
+            0x01 | 0x02 | 0x04 | 0x08  # gyro, accel, mag, baro
+            | 0x20  # GPS
+            | 0x400 | 0x800 | 0x1000 | 0x2000 | 0x4000  # rate, attitude, yaw, z, xy control
+            | 0x8000  # motor outputs
+            | 0x200000  # AHRS
+            | 0x2000000  # battery
+        )
+        prearm = 0x10000000  # MAV_SYS_STATUS_PREARM_CHECK: health bit set = pre-arm checks pass
+        geo = ned_to_geodetic(self.params.origin, self.pos[i])
+        speed_cm_s = int(round(math.hypot(self.vel[i, 0], self.vel[i, 1]) * 100.0))
+        cog = int(round(math.degrees(math.atan2(self.vel[i, 1], self.vel[i, 0])) % 360.0 * 100.0)) % 36000
+        return [
+            (
+                "SYS_STATUS",
+                {
+                    "onboard_control_sensors_present": sensors | prearm,
+                    "onboard_control_sensors_enabled": sensors | prearm,
+                    "onboard_control_sensors_health": sensors | prearm,
+                    "load": 200,
+                    "voltage_battery": 16200,
+                    "current_battery": -1,
+                    "battery_remaining": 100,
+                },
+            ),
+            ("EXTENDED_SYS_STATE", {"vtol_state": 0, "landed_state": int(self.landed_state()[i])}),
+            (
+                "GPS_RAW_INT",
+                {
+                    "time_usec": now_ns // 1000,
+                    "fix_type": 3,
+                    "lat": int(round(geo.lat_deg * 1e7)),
+                    "lon": int(round(geo.lon_deg * 1e7)),
+                    "alt": int(round(geo.alt_m * 1000.0)),
+                    "eph": 80,
+                    "epv": 120,
+                    "vel": min(speed_cm_s, 65534),
+                    "cog": cog if speed_cm_s > 0 else 65535,
+                    "satellites_visible": 16,
+                },
+            ),
+            (
+                "BATTERY_STATUS",
+                {
+                    "id": 0,
+                    "battery_function": 1,  # all flight systems
+                    "type": 3,  # LIPO
+                    "temperature": 32767,  # unknown
+                    "voltages": [16200] + [65535] * 9,
+                    "current_battery": -1,
+                    "current_consumed": -1,
+                    "energy_consumed": -1,
+                    "battery_remaining": 100,
+                },
+            ),
+        ]

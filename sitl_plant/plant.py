@@ -1,0 +1,718 @@
+"""The SITL plant process: N simulated PX4 vehicles behind real UDP MAVLink, truth on Zenoh.
+
+One thread, one selector over one nonblocking UDP socket per vehicle:
+- integration of every vehicle at `rate_hz` (vectorized numpy, fleet.Fleet.step);
+- telemetry at `telemetry_hz`: LOCAL_POSITION_NED, GLOBAL_POSITION_INT and ATTITUDE, framed by
+  sitl_plant.wire (struct + C CRC, no pymavlink object on the hot path) and sent as one
+  datagram per vehicle and destination (`bundle`; MAVLink over UDP may carry several packets in
+  a datagram and pymavlink/MAVSDK parse them; bundle=False sends one packet per datagram);
+- at 1 Hz: HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE, GPS_RAW_INT, BATTERY_STATUS,
+  HOME_POSITION;
+- whatever arrives is parsed and checked (CRC, signature), dispatched, answered to its sender.
+Each vehicle reads at most `rx_budget` datagrams per wake-up, so a flood on one port can neither
+stall the simulation nor starve the other vehicles (the kernel drops the excess).
+
+Ports (PX4 SITL convention): vehicle i (system id i, component 1) listens on
+plant_port_base+i-1 and sends to host:agent_port_base+i-1, and to host:gcs_port (0 = none) so a
+ground station sees the whole swarm. Replies (COMMAND_ACK, PARAM_VALUE, requested messages) go
+to the address the request came from.
+
+Ground truth (world NED) is published on keys.plant_truth(fleet) at the telemetry rate, with
+t = seconds since the t0 of the last "start" fleet command (None before one).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import selectors
+import socket
+import struct
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgspec
+import numpy as np
+
+from sitl_plant import wire
+from sitl_plant.fleet import CommandIn, Fleet, FleetParams, Mode
+from swarm import keys
+from swarm.clock import NS_PER_S, Clock, WallClock
+from swarm.errors import ScenarioError, VehicleError
+from swarm.geo import Geodetic, ned_to_geodetic
+from swarm.messages import FleetCommand, TruthFrame, TruthVehicle
+
+__all__ = ["PlantConfig", "Plant", "initial_conditions", "grid_positions", "STATUS_TAG", "READY_TAG"]
+
+_log = logging.getLogger("sitl_plant")
+
+STATUS_TAG = "PLANT_STATUS"
+READY_TAG = "PLANT_READY"
+
+# Hot-path payload layouts (wire order, checked against pymavlink's definitions at import).
+_LOCAL = struct.Struct("<Iffffff")
+_GLOBAL = struct.Struct("<IiiiihhhH")
+_ATTITUDE = struct.Struct("<Iffffff")
+_ID_LOCAL, _ID_GLOBAL, _ID_ATTITUDE = 32, 33, 30
+_CRC_LOCAL = wire.spec(_ID_LOCAL).crc_extra
+_CRC_GLOBAL = wire.spec(_ID_GLOBAL).crc_extra
+_CRC_ATTITUDE = wire.spec(_ID_ATTITUDE).crc_extra
+for _mid, _st in ((_ID_LOCAL, _LOCAL), (_ID_GLOBAL, _GLOBAL), (_ID_ATTITUDE, _ATTITUDE)):
+    if wire.spec(_mid).struct.format.lstrip("<") != _st.format.lstrip("<"):
+        raise VehicleError(f"pymavlink's layout of message {_mid} changed: update sitl_plant.plant")
+
+_SPEC_SETPOINT = wire.spec("SET_POSITION_TARGET_LOCAL_NED")
+_SPEC_COMMAND_LONG = wire.spec("COMMAND_LONG")
+_SPEC_COMMAND_INT = wire.spec("COMMAND_INT")
+_SPEC_PARAM_READ = wire.spec("PARAM_REQUEST_READ")
+_SPEC_PARAM_LIST = wire.spec("PARAM_REQUEST_LIST")
+_SPEC_PARAM_SET = wire.spec("PARAM_SET")
+_SPEC_SET_MODE = wire.spec("SET_MODE")
+_IGNORED_IDS = frozenset((0, 2, 4, 111, 66, 69, 126))  # heartbeat, time, ping, timesync, streams, manual
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Everything the plant needs; built from the CLI by sitl_plant.__main__."""
+
+    vehicles: int
+    fleet: str = "default"
+    scenario: str | None = None
+    rate_hz: float = 250.0
+    telemetry_hz: float = 50.0
+    tau_s: float = 0.0
+    max_speed_m_s: float = 0.0
+    offboard_loss_s: float = 0.5
+    host: str = "127.0.0.1"
+    bind: str = "0.0.0.0"
+    agent_port_base: int = 14540
+    plant_port_base: int = 14580
+    gcs_port: int = 14550
+    mavlink_key: str | None = None
+    seed: int = 0
+    grid_spacing_m: float = 5.0
+    origin: Geodetic = Geodetic(47.397742, 8.545594, 488.0)
+    zenoh: Any = None  # transport.ZenohOptions, or None for --no-zenoh
+    status_interval_s: float = 10.0
+    bundle: bool = True
+    rx_budget: int = 64
+    ground_ned_m: tuple[tuple[float, float, float], ...] | None = None  # overrides grid/scenario
+    headings_rad: tuple[float, ...] | None = None
+
+    def validate(self) -> None:
+        def bad(name: str, value: object, why: str) -> None:
+            raise VehicleError(f"--{name.replace('_', '-')} {value!r}: {why}")
+
+        if self.vehicles < 1 or self.vehicles > 250:
+            bad("vehicles", self.vehicles, "must be 1..250 (system ids are one byte; 255 is the GCS)")
+        for name in ("rate_hz", "telemetry_hz"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0 < v <= 2000):
+                bad(name, v, "must be in (0, 2000]")
+        if self.telemetry_hz > self.rate_hz:
+            bad("telemetry_hz", self.telemetry_hz, f"must not exceed --rate-hz {self.rate_hz}")
+        for name in ("tau_s", "max_speed_m_s", "offboard_loss_s", "grid_spacing_m"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                bad(name, v, "must be a finite number >= 0")
+        if self.offboard_loss_s <= 0:
+            bad("offboard_loss_s", self.offboard_loss_s, "must be > 0")
+        for name in ("agent_port_base", "plant_port_base"):
+            v = getattr(self, name)
+            if not (1 <= v and v + self.vehicles - 1 <= 65535):
+                bad(name, v, f"ports {v}..{v + self.vehicles - 1} must be in 1..65535")
+        if not 0 <= self.gcs_port <= 65535:
+            bad("gcs_port", self.gcs_port, "must be 0 (off) or a port")
+        lo, hi = self.plant_port_base, self.plant_port_base + self.vehicles - 1
+        if self.host in ("127.0.0.1", "localhost") and self.bind in ("0.0.0.0", "127.0.0.1"):
+            a_lo, a_hi = self.agent_port_base, self.agent_port_base + self.vehicles - 1
+            if a_lo <= hi and lo <= a_hi:
+                bad("agent_port_base", a_lo, f"agent ports {a_lo}..{a_hi} overlap plant ports {lo}..{hi}")
+            if lo <= self.gcs_port <= hi:
+                bad("gcs_port", self.gcs_port, f"is one of the plant ports {lo}..{hi}")
+
+
+def grid_positions(n: int, spacing_m: float) -> np.ndarray:
+    """Ground positions (n, e, 0) on a square grid, row by row (north), spaced spacing_m."""
+    cols = math.ceil(math.sqrt(n))
+    idx = np.arange(n)
+    return np.stack([(idx // cols) * spacing_m, (idx % cols) * spacing_m, np.zeros(n)], axis=1)
+
+
+def initial_conditions(cfg: PlantConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(ground positions (n, 3) world NED, headings (n,) rad): explicit, scenario, or grid."""
+    rng = np.random.default_rng(cfg.seed)
+    if cfg.ground_ned_m is not None:
+        ground = np.asarray(cfg.ground_ned_m, dtype=float).reshape(-1, 3)
+        if ground.shape[0] != cfg.vehicles:
+            raise VehicleError(f"{ground.shape[0]} initial positions for {cfg.vehicles} vehicles")
+    elif cfg.scenario is not None:
+        ground, headings = _scenario_initial(cfg.scenario, cfg.vehicles)
+        if cfg.headings_rad is None:
+            return ground, headings
+    else:
+        ground = grid_positions(cfg.vehicles, cfg.grid_spacing_m)
+    if cfg.headings_rad is not None:
+        headings = np.asarray(cfg.headings_rad, dtype=float)
+        if headings.shape != (cfg.vehicles,):
+            raise VehicleError(f"{headings.size} initial headings for {cfg.vehicles} vehicles")
+    else:
+        headings = rng.uniform(-math.pi, math.pi, cfg.vehicles)
+    return ground, headings
+
+
+def _scenario_agent_count(path: str) -> int:
+    return _scenario_initial(path, None)[0].shape[0]
+
+
+def _scenario_initial(path: str, vehicles: int | None) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        from swarm import scenario as scenario_mod
+    except ImportError as exc:
+        raise ScenarioError(f"--scenario {path}: swarm.scenario is not available ({exc})") from None
+    scn = scenario_mod.load_scenario(path)
+    ic = scenario_mod.initial_conditions(scn)
+    if isinstance(ic, tuple):
+        positions, headings = ic[0], ic[1]
+    else:
+        positions = getattr(ic, "positions", None)
+        if positions is None:
+            positions = ic.positions_m
+        headings = getattr(ic, "headings_rad", None)
+        if headings is None:
+            headings = ic.headings
+    pos = np.asarray(positions, dtype=float)
+    if pos.ndim != 2 or pos.shape[1] not in (2, 3):
+        raise ScenarioError(f"--scenario {path}: initial positions have shape {pos.shape}")
+    if pos.shape[1] == 2:
+        pos = np.hstack([pos, np.zeros((pos.shape[0], 1))])
+    pos[:, 2] = 0.0  # vehicles start landed: the [initial] table gives the ground position
+    if vehicles is not None and pos.shape[0] != vehicles:
+        raise ScenarioError(
+            f"--scenario {path} has {pos.shape[0]} agents but --vehicles is {vehicles}"
+        )
+    return pos, np.asarray(headings, dtype=float).reshape(pos.shape[0])
+
+
+@dataclass
+class _Counters:
+    values: dict[str, int] = field(default_factory=dict)
+
+    def bump(self, what: str, k: int = 1) -> None:
+        self.values[what] = self.values.get(what, 0) + k
+
+
+class Plant:
+    """The process body. `open()` binds everything, `run()` loops until `stop()`."""
+
+    def __init__(self, cfg: PlantConfig, clock: Clock | None = None) -> None:
+        cfg.validate()
+        self.cfg = cfg
+        self.clock = clock or WallClock()
+        self.n = cfg.vehicles
+        self.counters = _Counters()
+        self.rx_errors: dict[str, int] = {}
+        self.refusals: dict[str, int] = {}
+        self._stop = False
+        self._status_requested = False
+        self._socks: list[socket.socket] = []
+        self._sel: selectors.BaseSelector | None = None
+        self._session: Any = None
+        self._truth_pub: Any = None
+        self._cmd_inbox: Any = None
+        self._token: Any = None
+        self._drops: Any = None
+        self._t0_ns: int | None = None
+        self._started_ns = 0
+        self._ticks = 0
+        self._steps = 0
+        self._json = msgspec.json.Encoder()
+        ground, headings = initial_conditions(cfg)
+        params = FleetParams(
+            tau_s=cfg.tau_s,
+            max_speed_m_s=cfg.max_speed_m_s,
+            offboard_loss_s=cfg.offboard_loss_s,
+            origin=cfg.origin,
+        )
+        self.boot_ns = self.clock.now_ns()
+        self.fleet = Fleet(ground, headings, params, self.boot_ns)
+        ids = range(1, self.n + 1)
+        key_of = wire.load_keys(cfg.mavlink_key, ids) if cfg.mavlink_key else {}
+        self._signing = [wire.Signing(key_of[i]) if i in key_of else None for i in ids]
+        self._packers = [wire.Packer(i, 1, self._signing[i - 1]) for i in ids]
+        self._agent_addr = [(cfg.host, cfg.agent_port_base + i - 1) for i in ids]
+        self._gcs_addr = (cfg.host, cfg.gcs_port) if cfg.gcs_port else None
+
+    # --- lifecycle -----------------------------------------------------------------------
+    def open(self) -> Plant:
+        sel = selectors.DefaultSelector()
+        try:
+            for i in range(self.n):
+                port = self.cfg.plant_port_base + i
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                try:
+                    s.bind((self.cfg.bind, port))
+                except OSError as exc:
+                    s.close()
+                    raise VehicleError(
+                        f"vehicle {i + 1}: cannot bind UDP {self.cfg.bind}:{port}: {exc.strerror}"
+                    ) from None
+                s.setblocking(False)
+                self._socks.append(s)
+                sel.register(s, selectors.EVENT_READ, i)
+            self._sel = sel
+            if self.cfg.zenoh is not None:
+                self._open_zenoh()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def _open_zenoh(self) -> None:
+        from swarm import transport
+
+        self._session = transport.open_session(self.cfg.zenoh)
+        self._drops = transport.DropCounter()
+        self._truth_pub = transport.StatePublisher(self._session, keys.plant_truth(self.cfg.fleet))
+        self._cmd_inbox = transport.Inbox(
+            self._session, keys.fleet_cmd(self.cfg.fleet), FleetCommand, self._drops
+        )
+
+    def declare_alive(self) -> None:
+        """The liveliness token (after open: the launcher starts agents once it appears)."""
+        if self._session is not None:
+            from swarm import transport
+
+            self._token = transport.declare_alive(self._session, self.cfg.fleet, "plant", "0")
+
+    def close(self) -> None:
+        for obj in (self._token, self._cmd_inbox, self._truth_pub):
+            if obj is None:
+                continue
+            try:
+                obj.undeclare() if hasattr(obj, "undeclare") else obj.close()
+            except Exception as exc:  # closing must go on whatever Zenoh says
+                _log.debug("closing %r: %r", obj, exc)
+        self._token = self._cmd_inbox = self._truth_pub = None
+        if self._session is not None:
+            try:
+                self._session.close()
+            except Exception as exc:
+                _log.debug("closing the zenoh session: %r", exc)
+            self._session = None
+        if self._sel is not None:
+            self._sel.close()
+            self._sel = None
+        for s in self._socks:
+            s.close()
+        self._socks = []
+
+    def __enter__(self) -> Plant:
+        return self.open()
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def stop(self) -> None:
+        """Ask run() to return (safe from a signal handler)."""
+        self._stop = True
+
+    def request_status(self) -> None:
+        """Log a status line at the next loop turn (safe from a signal handler)."""
+        self._status_requested = True
+
+    # --- the loop ------------------------------------------------------------------------
+    def run(self, duration_s: float | None = None) -> None:
+        """Simulate until stop() (or for duration_s)."""
+        if self._sel is None:
+            raise VehicleError("Plant.run() before open()")
+        clock = self.clock
+        step_ns = int(round(NS_PER_S / self.cfg.rate_hz))
+        dt_s = step_ns / NS_PER_S
+        tel_ns = int(round(NS_PER_S / self.cfg.telemetry_hz))
+        status_ns = int(self.cfg.status_interval_s * NS_PER_S) if self.cfg.status_interval_s > 0 else 0
+        now = clock.now_ns()
+        self._started_ns = now
+        end_ns = now + int(duration_s * NS_PER_S) if duration_s is not None else None
+        next_step = now + step_ns
+        next_tel = now
+        next_slow = now
+        next_status = now + status_ns if status_ns else None
+        max_catchup = max(1, int(self.cfg.rate_hz // 4))
+        select = self._sel.select
+        fleet = self.fleet
+        while not self._stop:
+            now = clock.now_ns()
+            if end_ns is not None and now >= end_ns:
+                break
+            if now >= next_step:
+                k = (now - next_step) // step_ns + 1
+                if k > max_catchup:
+                    # Far behind (CPU starved): integrate the lost time in one exact step.
+                    self.counters.bump("late_steps", int(k - max_catchup))
+                    fleet.step(dt_s * (k - max_catchup + 1))
+                    k_run = max_catchup - 1
+                else:
+                    k_run = k
+                for _ in range(int(k_run)):
+                    fleet.step(dt_s)
+                self._steps += int(k)
+                next_step += k * step_ns
+                for i in fleet.supervise(now):
+                    # Like a command's mode change, tell the clients at once.
+                    self._send_heartbeat_now(i, now, self._agent_addr[i])
+            if now >= next_tel:
+                self._send_telemetry(now)
+                self._publish_truth(now)
+                self._poll_commands()
+                next_tel += tel_ns
+                if next_tel <= now:
+                    # More than a period late (CPU starved): skip the missed ticks but stay on
+                    # the original schedule.
+                    missed = (now - next_tel) // tel_ns + 1
+                    self.counters.bump("telemetry_late", int(missed))
+                    next_tel += missed * tel_ns
+            if now >= next_slow:
+                self._send_slow(now)
+                next_slow += NS_PER_S
+                if next_slow <= now:
+                    next_slow = now + NS_PER_S
+            if fleet.events:
+                for text in fleet.events:
+                    _log.info("%s", text)
+                fleet.events.clear()
+            if self._status_requested or (next_status is not None and now >= next_status):
+                self._status_requested = False
+                self.log_status()
+                if next_status is not None:
+                    next_status = now + status_ns
+            wake = min(next_step, next_tel, next_slow)
+            timeout_s = max(0.0, (wake - clock.now_ns()) / NS_PER_S)
+            for key, _mask in select(timeout_s):
+                self._receive(key.data)
+
+    # --- receiving -----------------------------------------------------------------------
+    def _receive(self, i: int) -> None:
+        sock = self._socks[i]
+        budget = self.cfg.rx_budget
+        now = self.clock.now_ns()
+        errors = self.rx_errors
+        signing = self._signing[i]
+        bump = self.counters.bump
+        while budget > 0:
+            try:
+                data, addr = sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # e.g. an ICMP error reported on the socket
+                bump("rx_os_errors")
+                _log.debug("vehicle %d: recvfrom: %r", i + 1, exc)
+                return
+            budget -= 1
+            bump("datagrams_rx")
+            before = sum(errors.values())
+            frames = wire.parse_datagram(data, signing, now, errors)
+            if sum(errors.values()) != before:
+                bump("bad_datagrams")
+            for fr in frames:
+                try:
+                    self._dispatch(i, fr, addr, now)
+                except Exception as exc:  # a message we mis-handle must not stop the plant
+                    bump("handler_errors")
+                    _log.warning("vehicle %d: message %d from %s: %r", i + 1, fr.msgid, addr, exc)
+        bump("rx_budget_exhausted")
+
+    def _dispatch(self, i: int, fr: wire.Frame, addr: tuple[str, int], now: int) -> None:
+        msgid = fr.msgid
+        fleet = self.fleet
+        sysid = i + 1
+        if msgid == 84:
+            f = _SPEC_SETPOINT.unpack(fr.payload)
+            why = fleet.handle_setpoint(i, f, now)
+            if not why:
+                self.counters.bump("setpoints_accepted")
+            elif why == "wrong_target":
+                self.counters.bump("wrong_target")
+            else:
+                self.counters.bump("setpoints_refused")
+                self.refusals[why] = self.refusals.get(why, 0) + 1
+            return
+        if msgid in (76, 75):
+            is_int = msgid == 75
+            f = (_SPEC_COMMAND_INT if is_int else _SPEC_COMMAND_LONG).unpack(fr.payload)
+            if f["target_system"] not in (0, sysid) or f["target_component"] not in (0, 1):
+                self.counters.bump("wrong_target")
+                return
+            if is_int:
+                params = (f["param1"], f["param2"], f["param3"], f["param4"], float(f["x"]), float(f["y"]), f["z"])
+            else:
+                params = tuple(f[f"param{k}"] for k in range(1, 8))
+            cmd = CommandIn(
+                command=f["command"],
+                params=params,  # type: ignore[arg-type]
+                target_system=f["target_system"],
+                target_component=f["target_component"],
+                source_system=fr.sysid,
+                source_component=fr.compid,
+                is_int=is_int,
+            )
+            was = (bool(fleet.armed[i]), int(fleet.mode[i]))
+            result, reply = fleet.handle_command(i, cmd, now)
+            self.counters.bump("commands")
+            if result != 0:
+                self.counters.bump("commands_refused")
+            pk = self._packers[i]
+            out = [
+                pk.message(
+                    "COMMAND_ACK",
+                    now,
+                    command=cmd.command,
+                    result=result,
+                    target_system=fr.sysid,
+                    target_component=fr.compid,
+                )
+            ]
+            out += [pk.message(name, now, **values) for name, values in reply.messages]
+            self._send_to(i, out, addr)
+            if (bool(fleet.armed[i]), int(fleet.mode[i])) != was:
+                self._send_heartbeat_now(i, now, addr)
+            return
+        if msgid == 20:
+            f = _SPEC_PARAM_READ.unpack(fr.payload)
+            if f["target_system"] != sysid:
+                self.counters.bump("wrong_target")
+                return
+            if f["param_index"] >= 0:
+                msg = fleet.param_by_index(i, f["param_index"])
+            else:
+                msg = fleet.param_value(i, f["param_id"])
+            if msg is None:
+                self.counters.bump("unknown_param")
+                return
+            self._send_to(i, [self._packers[i].message(msg[0], now, **msg[1])], addr)
+            return
+        if msgid == 21:
+            f = _SPEC_PARAM_LIST.unpack(fr.payload)
+            if f["target_system"] not in (0, sysid):
+                self.counters.bump("wrong_target")
+                return
+            pk = self._packers[i]
+            out = []
+            for name in fleet.params_table[i]:
+                msg = fleet.param_value(i, name)
+                if msg is not None:
+                    out.append(pk.message(msg[0], now, **msg[1]))
+            self._send_to(i, out, addr)
+            return
+        if msgid == 23:
+            f = _SPEC_PARAM_SET.unpack(fr.payload)
+            if f["target_system"] != sysid:
+                self.counters.bump("wrong_target")
+                return
+            msg = fleet.param_set(i, f["param_id"], f["param_value"])
+            if msg is None:
+                self.counters.bump("unknown_param")
+                return
+            self._send_to(i, [self._packers[i].message(msg[0], now, **msg[1])], addr)
+            return
+        if msgid == 11:
+            f = _SPEC_SET_MODE.unpack(fr.payload)
+            if f["target_system"] != sysid:
+                self.counters.bump("wrong_target")
+                return
+            custom = f["custom_mode"]
+            was = int(fleet.mode[i])
+            result, _ = fleet.handle_command(
+                i,
+                CommandIn(
+                    command=176,
+                    params=(float(f["base_mode"]), float((custom >> 16) & 0xFF), float((custom >> 24) & 0xFF), 0.0, 0.0, 0.0, 0.0),
+                    target_system=sysid,
+                    target_component=1,
+                    source_system=fr.sysid,
+                    source_component=fr.compid,
+                ),
+                now,
+            )
+            self.counters.bump("commands")
+            if result != 0:
+                self.counters.bump("commands_refused")
+            if int(fleet.mode[i]) != was:
+                self._send_heartbeat_now(i, now, addr)
+            return
+        if msgid in _IGNORED_IDS:
+            return
+        self.counters.bump("ignored_messages")
+
+    # --- sending -------------------------------------------------------------------------
+    def _sendto(self, i: int, data: bytes, addr: tuple[str, int]) -> None:
+        try:
+            self._socks[i].sendto(data, addr)
+        except (BlockingIOError, InterruptedError):
+            self.counters.bump("tx_dropped")
+        except OSError as exc:
+            self.counters.bump("tx_errors")
+            _log.debug("vehicle %d: sendto %s: %r", i + 1, addr, exc)
+
+    def _send_to(self, i: int, frames: list[bytes], addr: tuple[str, int]) -> None:
+        if self.cfg.bundle:
+            if frames:
+                self._sendto(i, b"".join(frames), addr)
+        else:
+            for fr in frames:
+                self._sendto(i, fr, addr)
+
+    def _broadcast(self, i: int, frames: list[bytes]) -> None:
+        """To the vehicle's agent and to the ground station."""
+        self._send_to(i, frames, self._agent_addr[i])
+        if self._gcs_addr is not None:
+            self._send_to(i, frames, self._gcs_addr)
+
+    def _send_heartbeat_now(self, i: int, now: int, requester: tuple[str, int]) -> None:
+        name, values = self.fleet.heartbeat(i)
+        frame = self._packers[i].message(name, now, **values)
+        self._broadcast(i, [frame])
+        if requester != self._agent_addr[i] and requester != self._gcs_addr:
+            self._send_to(i, [frame], requester)
+
+    def _send_slow(self, now: int) -> None:
+        fleet = self.fleet
+        for i in range(self.n):
+            pk = self._packers[i]
+            msgs = [fleet.heartbeat(i)] + fleet.slow_messages(i, now) + [fleet.home_position(i, now)]
+            self._broadcast(i, [pk.message(name, now, **values) for name, values in msgs])
+
+    def _send_telemetry(self, now: int) -> None:
+        fleet = self.fleet
+        self._ticks += 1
+        pos = fleet.pos
+        vel = fleet.vel
+        local = (pos - fleet.home_ned).tolist()
+        vel_l = vel.tolist()
+        geo = ned_to_geodetic(self.cfg.origin, pos)
+        lat = np.rint(np.atleast_1d(geo.lat_deg) * 1e7).astype(np.int64).tolist()
+        lon = np.rint(np.atleast_1d(geo.lon_deg) * 1e7).astype(np.int64).tolist()
+        alt = np.rint(np.atleast_1d(geo.alt_m) * 1000.0).astype(np.int64).tolist()
+        rel = np.rint((fleet.home_ned[:, 2] - pos[:, 2]) * 1000.0).astype(np.int64).tolist()
+        vcm = np.clip(np.rint(vel * 100.0), -32768, 32767).astype(np.int64).tolist()
+        hdg = (np.rint(np.degrees(fleet.yaw) % 360.0 * 100.0).astype(np.int64) % 36000).tolist()
+        yaw = fleet.yaw.tolist()
+        yaw_rate = fleet.yaw_rate.tolist()
+        tb = fleet.time_boot_ms(now)
+        pack_l, pack_g, pack_a = _LOCAL.pack, _GLOBAL.pack, _ATTITUDE.pack
+        packers = self._packers
+        agent_addr = self._agent_addr
+        gcs = self._gcs_addr
+        socks = self._socks
+        bundle = self.cfg.bundle
+        for i in range(self.n):
+            x, y, z = local[i]
+            vx, vy, vz = vel_l[i]
+            vxc, vyc, vzc = vcm[i]
+            frame = packers[i].frame
+            f1 = frame(_ID_LOCAL, _CRC_LOCAL, pack_l(tb, x, y, z, vx, vy, vz), now)
+            f2 = frame(_ID_GLOBAL, _CRC_GLOBAL, pack_g(tb, lat[i], lon[i], alt[i], rel[i], vxc, vyc, vzc, hdg[i]), now)
+            f3 = frame(_ID_ATTITUDE, _CRC_ATTITUDE, pack_a(tb, 0.0, 0.0, yaw[i], 0.0, 0.0, yaw_rate[i]), now)
+            sock = socks[i]
+            try:
+                if bundle:
+                    data = f1 + f2 + f3
+                    sock.sendto(data, agent_addr[i])
+                    if gcs is not None:
+                        sock.sendto(data, gcs)
+                else:
+                    for data in (f1, f2, f3):
+                        sock.sendto(data, agent_addr[i])
+                        if gcs is not None:
+                            sock.sendto(data, gcs)
+            except (BlockingIOError, InterruptedError):
+                self.counters.bump("tx_dropped")
+            except OSError:
+                self.counters.bump("tx_errors")
+
+    # --- zenoh ---------------------------------------------------------------------------
+    def _poll_commands(self) -> None:
+        if self._cmd_inbox is None:
+            return
+        for _key, cmd in self._cmd_inbox.drain():
+            if cmd.kind == "start":
+                t0 = cmd.t0_ns if cmd.t0_ns is not None else cmd.issued_ns
+                if t0 != self._t0_ns:
+                    self._t0_ns = t0
+                    _log.info("start command %s: mission t0 = %d ns", cmd.cmd_id, t0)
+
+    def truth_frame(self, now: int) -> TruthFrame:
+        fleet = self.fleet
+        pos = fleet.pos.tolist()
+        vel = fleet.vel.tolist()
+        yaw = fleet.yaw.tolist()
+        t = (now - self._t0_ns) / NS_PER_S if self._t0_ns is not None else None
+        return TruthFrame(
+            stamp_ns=now,
+            t=t,
+            vehicles=[
+                TruthVehicle(id=i + 1, position=pos[i], velocity=vel[i], yaw=yaw[i]) for i in range(self.n)
+            ],
+        )
+
+    def _publish_truth(self, now: int) -> None:
+        if self._truth_pub is None:
+            return
+        fleet = self.fleet
+        if not (np.isfinite(fleet.pos).all() and np.isfinite(fleet.vel).all() and np.isfinite(fleet.yaw).all()):
+            self.counters.bump("truth_nonfinite")
+            return
+        # Finiteness is checked above on the arrays, so msgspec's encoder can be used directly
+        # (messages.encode would re-walk the frame looking for NaN because t may be null).
+        try:
+            self._truth_pub.put_bytes(self._json.encode(self.truth_frame(now)))
+        except Exception as exc:  # a congested or closing session must not stop the plant
+            self.counters.bump("truth_put_errors")
+            _log.debug("truth put: %r", exc)
+
+    # --- status --------------------------------------------------------------------------
+    def status(self) -> dict[str, Any]:
+        """Counters and a summary of the fleet (also logged as `PLANT_STATUS {json}`)."""
+        fleet = self.fleet
+        now = self.clock.now_ns()
+        c = dict(self.counters.values)
+        signature_failures = sum(self.rx_errors.get(k, 0) for k in ("unsigned", "bad_signature", "replay"))
+        modes: dict[str, int] = {}
+        for m in fleet.mode.tolist():
+            name = Mode(m).name
+            modes[name] = modes.get(name, 0) + 1
+        return {
+            "vehicles": self.n,
+            "uptime_s": round((now - self.boot_ns) / NS_PER_S, 3),
+            "steps": self._steps,
+            "telemetry_ticks": self._ticks,
+            "armed": int(fleet.armed.sum()),
+            "modes": modes,
+            "bad_datagrams": c.get("bad_datagrams", 0),
+            "setpoints_refused": c.get("setpoints_refused", 0),
+            "signature_failures": signature_failures,
+            "counters": c,
+            "rx_errors": dict(self.rx_errors),
+            "setpoint_refusals": dict(self.refusals),
+            "autopilot": dict(fleet.counters),
+            "zenoh_drops": self._drops.counts if self._drops is not None else {},
+            "t0_ns": self._t0_ns,
+        }
+
+    def log_status(self) -> None:
+        _log.info("%s %s", STATUS_TAG, json.dumps(self.status(), sort_keys=True))
+
+    def ready_info(self) -> dict[str, Any]:
+        return {
+            "vehicles": self.n,
+            "boot_ns": self.boot_ns,
+            "plant_ports": [self.cfg.plant_port_base, self.cfg.plant_port_base + self.n - 1],
+            "agent_ports": [self.cfg.agent_port_base, self.cfg.agent_port_base + self.n - 1],
+            "gcs_port": self.cfg.gcs_port,
+            "signing": any(s is not None for s in self._signing),
+            "zenoh": self._session is not None,
+            "fleet": self.cfg.fleet,
+            "home_ned_m": self.fleet.home_ned.tolist(),
+            "headings_rad": self.fleet.yaw.tolist(),
+        }
