@@ -27,7 +27,7 @@ services:
     <<: *swarm
     command: ["python", "-m", "sitl_plant", "--vehicles", "4", "--fleet", "demo",
               "--scenario", "scenarios/paper_square.toml", "--gcs-port", "0",
-              "--agent-host", "agent{id}",
+              "--host", "agent{id}",
               "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--no-scouting"]
 
   agent1:

@@ -51,7 +51,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tau-s", type=float, default=0.0, help="first-order velocity time constant (0: ideal)")
     p.add_argument("--max-speed-m-s", type=float, default=0.0, help="speed limit (0: none)")
     p.add_argument("--offboard-loss-s", type=float, default=0.5, help="setpoint loss time before HOLD (COM_OF_LOSS_T)")
-    p.add_argument("--host", default="127.0.0.1", help="destination host of agents and ground station")
+    p.add_argument(
+        "--host", default="127.0.0.1",
+        help="destination host of agents and ground station; {id} is replaced by the vehicle id"
+        " (e.g. agent{id} in docker-compose)",
+    )
     p.add_argument("--bind", default="0.0.0.0", help="address the vehicle ports bind to")
     p.add_argument("--agent-port-base", type=int, default=14540, help="vehicle i sends to this + i - 1")
     p.add_argument("--plant-port-base", type=int, default=14580, help="vehicle i listens on this + i - 1")

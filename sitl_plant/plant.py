@@ -241,8 +241,8 @@ class Plant:
         key_of = wire.load_keys(cfg.mavlink_key, ids) if cfg.mavlink_key else {}
         self._signing = [wire.Signing(key_of[i]) if i in key_of else None for i in ids]
         self._packers = [wire.Packer(i, 1, self._signing[i - 1]) for i in ids]
-        self._agent_addr = [(cfg.host, cfg.agent_port_base + i - 1) for i in ids]
-        self._gcs_addr = (cfg.host, cfg.gcs_port) if cfg.gcs_port else None
+        self._agent_addr = [(self._resolve(i), cfg.agent_port_base + i - 1) for i in ids]
+        self._gcs_addr = (self._resolve(0), cfg.gcs_port) if cfg.gcs_port else None
 
     # --- lifecycle -----------------------------------------------------------------------
     def open(self) -> Plant:
@@ -576,7 +576,26 @@ class Plant:
         if requester != self._agent_addr[i] and requester != self._gcs_addr:
             self._send_to(i, [frame], requester)
 
+    def _resolve(self, vehicle_id: int) -> str:
+        """The destination of a vehicle's agent: --host, where '{id}' becomes the vehicle id
+        (e.g. 'agent{id}' in docker-compose). Names are resolved here, not on every send; a
+        name that does not resolve yet (its container is not up) is retried at 1 Hz."""
+        name = self.cfg.host.replace("{id}", str(vehicle_id)) if vehicle_id else self.cfg.host
+        if "{id}" in name:
+            name = "127.0.0.1"  # the ground-station port of a per-agent pattern: loopback
+        try:
+            return socket.gethostbyname(name)
+        except OSError:
+            return name
+
+    def _refresh_destinations(self) -> None:
+        if "{id}" not in self.cfg.host and self.cfg.host.replace(".", "").isdigit():
+            return
+        ports = [port for _host, port in self._agent_addr]
+        self._agent_addr = [(self._resolve(i + 1), port) for i, port in enumerate(ports)]
+
     def _send_slow(self, now: int) -> None:
+        self._refresh_destinations()
         fleet = self.fleet
         for i in range(self.n):
             pk = self._packers[i]
