@@ -52,7 +52,9 @@ class RunPlan:
     router_endpoint: str | None
     agent_port_base: int
     plant_port_base: int
-    secure: bool = False
+    # --secure: per-identity Zenoh client configs (router ACL) and per-vehicle MAVLink keys
+    secure_configs: dict[str, Path] | None = None
+    mavlink_keys: Path | None = None
 
 
 def _py(module: str) -> list[str]:
@@ -61,22 +63,35 @@ def _py(module: str) -> list[str]:
 
 def plan_commands(plan: RunPlan) -> list[Child]:
     """The child processes of a run, in start order (the same CLIs docker-compose uses)."""
-    zargs = plan.zenoh.to_argv()
+    shared = plan.zenoh.to_argv()
+
+    def zargs(identity: str) -> list[str]:
+        if plan.secure_configs is None:
+            return shared
+        conf = str(plan.secure_configs[identity])
+        return ["--zenoh-mode", "client", "--zenoh-config", conf, "--no-scouting"]
+
+    def key_args(vehicle: int | None) -> list[str]:
+        if plan.mavlink_keys is None:
+            return []
+        from swarm.security import mavlink_key_path
+
+        path = plan.mavlink_keys if vehicle is None else mavlink_key_path(plan.mavlink_keys, vehicle)
+        return ["--mavlink-key", str(path)]
+
     children: list[Child] = []
     if plan.router_endpoint:
-        children.append(
-            Child(
-                "router",
-                _py("swarm.cli") + ["router", "--listen", plan.router_endpoint, "--no-scouting"],
-            )
-        )
+        router = _py("swarm.cli") + ["router", "--listen", plan.router_endpoint, "--no-scouting"]
+        if plan.secure_configs is not None:
+            router += ["--zenoh-config", str(plan.secure_configs["router"])]
+        children.append(Child("router", router))
     children.append(
         Child(
             "recorder",
             _py("swarm.cli")
             + ["record", "--fleet", plan.fleet, "--out", str(plan.out / "run.mcap")]
             + ["--scenario", str(plan.scenario)]
-            + zargs,
+            + zargs("recorder"),
         )
     )
     ports = [
@@ -92,14 +107,19 @@ def plan_commands(plan: RunPlan) -> list[Child]:
             + ["--vehicles", str(len(plan.agents)), "--fleet", plan.fleet]
             + ["--scenario", str(plan.scenario), "--gcs-port", "0"]
             + ports
-            + zargs,
+            + key_args(None)
+            + zargs("plant"),
         )
     )
     for agent_id in plan.agents:
         children.append(
             Child(
                 f"agent{agent_id}",
-                _py("agent_proc") + ["--fleet", plan.fleet, "--id", str(agent_id)] + ports + zargs,
+                _py("agent_proc")
+                + ["--fleet", plan.fleet, "--id", str(agent_id)]
+                + ports
+                + key_args(agent_id)
+                + zargs(f"agent{agent_id}"),
             )
         )
     children.append(
@@ -108,7 +128,7 @@ def plan_commands(plan: RunPlan) -> list[Child]:
             _py("ground_station")
             + ["run", str(plan.scenario), "--fleet", plan.fleet]
             + ["--duration", f"{plan.duration_s:g}"]
-            + zargs,
+            + zargs("ground"),
         )
     )
     return children
@@ -172,8 +192,7 @@ class _Run:
         by_name = {c.name: c for c in self.children}
         if "router" in by_name:
             self._start(by_name["router"])
-            time.sleep(0.5)
-        with transport.open_session(self.plan.zenoh) as session:
+        with self._open_session() as session:
             self._start(by_name["recorder"])
             self._wait_alive(session, "recorder", None, 30)
             self._start(by_name["plant"])
@@ -198,6 +217,24 @@ class _Run:
             # Let the recorder take the last samples of the stop.
             time.sleep(0.5)
         return 0
+
+    def _open_session(self):
+        """The launcher's own (read-only) session; a client retries until the router is up."""
+        opts = self.plan.zenoh
+        if self.plan.secure_configs is not None:
+            conf = str(self.plan.secure_configs["launcher"])
+            opts = transport.ZenohOptions(mode="client", config_file=conf, scouting=False)
+        deadline = time.monotonic() + 20
+        while True:
+            try:
+                return transport.open_session(opts)
+            except SwarmError:
+                if opts.mode != "client" or time.monotonic() > deadline:
+                    raise
+                dead = self._dead_child()
+                if dead is not None:
+                    raise LaunchError(self._death_message(dead)) from None
+                time.sleep(0.2)
 
     def shutdown(self) -> dict[str, int | None]:
         """Stop in reverse start order; SIGKILL what does not stop within the grace period."""
@@ -233,14 +270,15 @@ def _summarise(report: dict) -> list[str]:
     ang = form.get("angular_velocity_rad_s", {})
     lines = [
         f"scenario {report.get('scenario')}  agents {report.get('agents')}  "
-        f"duration {report.get('duration_s', 0):.1f} s",
-        f"steady-state max |e| {form.get('steady_state_max_abs_error_m', float('nan')):.4f} m  "
-        f"rms {form.get('rms_error_m', float('nan')):.4f} m  "
-        f"settling {form.get('settling_time_s')} s",
+        f"duration {_fmt(report.get('duration_s'))} s",
+        f"steady-state max |e| {_fmt(form.get('steady_state_max_abs_error_m'))} m  "
+        f"rms {_fmt(form.get('rms_error_m'))} m  "
+        f"settling {_fmt(form.get('settling_time_s'))} s",
     ]
     if ang:
         lines.append(
-            f"angular velocity design {_fmt(ang.get('design'))} rad/s, "
+            f"angular velocity design {_fmt(ang.get('design'))} rad/s "
+            f"(expected mean {_fmt(ang.get('expected_mean'))}), "
             f"measured {_fmt(ang.get('measured'))} rad/s"
         )
     if loop:
@@ -273,6 +311,12 @@ def _parser(prog: str, demo: bool) -> argparse.ArgumentParser:
     parser.add_argument("--fleet", default=None, help="fleet name (default: a fresh one)")
     parser.add_argument("--router", action="store_true", help="run through `swarm router` (clients)")
     parser.add_argument("--router-port", type=int, default=7447)
+    parser.add_argument(
+        "--secure", action="store_true",
+        help="through a router with user/password login and a per-identity ACL, and MAVLink "
+        "signing with one key per vehicle (implies --router)",
+    )
+    parser.add_argument("--tls", action="store_true", help="with --secure: TLS to the router")
     parser.add_argument("--agent-port-base", type=int, default=14540)
     parser.add_argument("--plant-port-base", type=int, default=14580)
     parser.add_argument(
@@ -294,22 +338,40 @@ def run(args: argparse.Namespace, scenario_path: Path) -> int:
     fleet = keys.validate_fleet(args.fleet or f"run{os.getpid()}")
     zenoh_opts = transport.ZenohOptions.from_args(args)
     router_endpoint = None
-    if args.router:
-        router_endpoint = f"tcp/127.0.0.1:{args.router_port}"
+    n_agents = scenario_agent_count(scenario)
+    if args.router or args.secure or args.tls:
+        scheme = "tls" if args.tls else "tcp"
+        router_endpoint = f"{scheme}/127.0.0.1:{args.router_port}"
         zenoh_opts = transport.ZenohOptions(
             mode="client", connect=(router_endpoint,), scouting=False
         )
+    secure_configs = mavlink_keys = None
+    secrets = None
+    if args.secure or args.tls:
+        import tempfile
+
+        from swarm import security
+
+        # Secrets stay out of the run directory (it is meant to be shared).
+        secrets = tempfile.TemporaryDirectory(prefix="swarm-secure-")
+        secure_configs = security.write_secure_configs(
+            Path(secrets.name) / "zenoh", fleet, n_agents, router_endpoint, tls=args.tls
+        )
+        mavlink_keys = Path(secrets.name) / "mavlink"
+        security.make_mavlink_keys(mavlink_keys, n_agents)
     duration = float(args.duration if args.duration is not None else scenario.duration_s)
     plan = RunPlan(
         scenario=scenario_path.resolve(),
         out=out,
         fleet=fleet,
         duration_s=duration,
-        agents=list(range(1, scenario_agent_count(scenario) + 1)),
+        agents=list(range(1, n_agents + 1)),
         zenoh=zenoh_opts,
         router_endpoint=router_endpoint,
         agent_port_base=args.agent_port_base,
         plant_port_base=args.plant_port_base,
+        secure_configs=secure_configs,
+        mavlink_keys=mavlink_keys,
     )
     runner = _Run(plan)
 
@@ -329,6 +391,8 @@ def run(args: argparse.Namespace, scenario_path: Path) -> int:
         codes = runner.shutdown()
         signal.signal(signal.SIGINT, old_int)
         signal.signal(signal.SIGTERM, old_term)
+        if secrets is not None:
+            secrets.cleanup()
     (out / "logs" / "exit_codes.json").write_text(json.dumps(codes, indent=2))
     if runner.stop_requested.is_set():
         print(f"swarm run: {runner.reason}; every process stopped", file=sys.stderr)
@@ -363,7 +427,7 @@ def run(args: argparse.Namespace, scenario_path: Path) -> int:
 
 
 def scenario_agent_count(scenario) -> int:
-    return len(scenario.formation.positions)
+    return scenario.n_agents
 
 
 def main(argv: list[str]) -> int:

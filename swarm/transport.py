@@ -147,6 +147,11 @@ def zenoh_config(opts: ZenohOptions, *, lease_ms: int | None = None) -> zenoh.Co
             conf.insert_json5("scouting/multicast/address", json.dumps(_MULTICAST_ADDRESS))
         # Routers and clients gossip; peers on loopback find each other by multicast.
         conf.insert_json5("scouting/gossip/enabled", json.dumps(True))
+        # States are express (one batch each): with the default 2-batch queue a process that
+        # is briefly starved of CPU drops them. A deeper queue absorbs a scheduling hiccup;
+        # drop-on-congestion still bounds the latency.
+        for prio in ("interactive_high", "data_high"):
+            conf.insert_json5(f"transport/link/tx/queue/size/{prio}", json.dumps(16))
     lease = lease_ms if lease_ms is not None else opts.lease_ms
     if lease is not None:
         conf.insert_json5("transport/link/tx/lease", json.dumps(int(lease)))

@@ -126,3 +126,35 @@ def wait_for(cond: Callable[[], object], timeout_s: float, what: str, poll_s: fl
             return value
         time.sleep(poll_s)
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+class RunResult:
+    """A finished `swarm run` (shared by the tests that inspect a real distributed run)."""
+
+    def __init__(self, out: Path, returncode: int, stdout: str, stderr: str, fleet: str) -> None:
+        self.out = out
+        self.returncode = returncode
+        self.stdout = stdout
+        self.stderr = stderr
+        self.fleet = fleet
+
+    @property
+    def mcap(self) -> Path:
+        return self.out / "run.mcap"
+
+
+@pytest.fixture(scope="session")
+def paper_run(tmp_path_factory) -> RunResult:
+    """One real multi-process `swarm run` of the paper's square (plant, 4 agents, recorder,
+    ground station), 14 s of mission; several test modules read its run directory."""
+    out = tmp_path_factory.mktemp("paper_run")
+    fleet = new_fleet("run")
+    agent_base = free_port_base(8)
+    plant_base = free_port_base(8)
+    argv = [
+        PY, "-m", "swarm.cli", "run", str(REPO / "scenarios" / "paper_square.toml"),
+        "--out", str(out), "--duration", "14", "--fleet", fleet,
+        "--agent-port-base", str(agent_base), "--plant-port-base", str(plant_base),
+    ]
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=240, cwd=REPO)
+    return RunResult(out, proc.returncode, proc.stdout, proc.stderr, fleet)
