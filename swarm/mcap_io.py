@@ -31,7 +31,7 @@ import zstandard
 from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from swarm import keys
 from swarm.errors import RecordingError
@@ -50,6 +50,7 @@ from swarm.messages import (
 
 __all__ = [
     "RunWriter",
+    "Record",
     "ReadState",
     "ChannelInfo",
     "FileSummary",
@@ -58,10 +59,12 @@ __all__ = [
     "topic_matches",
     "iter_messages",
     "iter_records",
+    "raw_records",
     "read_metadata",
     "read_channels",
     "summarize",
     "rewrite_fleet",
+    "SeqGaps",
     "fleet_of_topic",
     "SCHEMA_ENCODING",
     "MESSAGE_ENCODING",
@@ -198,7 +201,7 @@ class RunWriter:
         self.chunk_flush_s = float(chunk_flush_s)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+            self._file = open(self.path, "wb")
         except OSError as exc:
             raise RecordingError(f"cannot create {self.path}: {exc}") from None
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=compression)
@@ -207,6 +210,7 @@ class RunWriter:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._seq: dict[int, int] = {}
+        self._design_channels: set[int] = set()
         self.counts: dict[str, int] = {}
         self._last_flush = time.monotonic()
         self._closed = False
@@ -231,6 +235,9 @@ class RunWriter:
             topic=key, message_encoding=MESSAGE_ENCODING, schema_id=sid
         )
         self._seq[cid] = 0
+        split = _split(key)
+        if split is not None and split[1] == _DESIGN_SUFFIX:
+            self._design_channels.add(cid)
         return cid
 
     def write(
@@ -248,7 +255,10 @@ class RunWriter:
         metadata record "design".
         """
         if isinstance(msg, msgspec.Struct):
-            payload = encode(msg)
+            try:
+                payload = encode(msg)
+            except TypeError as exc:  # e.g. a numpy float where a float belongs
+                raise RecordingError(f"{key}: cannot encode {type(msg).__name__}: {exc}") from None
             schema_type = schema_type or type(msg)
         elif isinstance(msg, bytes | bytearray | memoryview):
             payload = bytes(msg)
@@ -269,8 +279,7 @@ class RunWriter:
                 sequence=seq & 0xFFFFFFFF,
             )
             self.counts[key] = self.counts.get(key, 0) + 1
-            split = _split(key)
-            if split is not None and split[1] == _DESIGN_SUFFIX:
+            if cid in self._design_channels:
                 self._metadata_locked(DESIGN_METADATA, {"json": payload.decode(), "topic": key})
             self._maybe_flush_locked()
 
@@ -340,15 +349,25 @@ class ReadState:
 _READ_ERRORS = (McapError, struct.error, zstandard.ZstdError, ValueError, EOFError, OSError)
 
 
-def _raw_records(path: str | Path, state: ReadState, validate_crcs: bool = True) -> Iterator[Any]:
+def raw_records(path: str | Path, state: ReadState, validate_crcs: bool = True) -> Iterator[Any]:
     """Every record in file order (chunks opened); stops quietly at the first broken one."""
     from mcap.records import Footer
 
     try:
-        stream = open(path, "rb")  # noqa: SIM115 - closed below
+        stream = open(path, "rb")
     except OSError as exc:
         raise RecordingError(f"cannot open {path}: {exc}") from None
     with stream:
+        head = stream.read(len(MCAP0_MAGIC))
+        if head != MCAP0_MAGIC[: len(head)]:
+            raise RecordingError(f"{path} is not an MCAP file (magic {head!r})")
+        if len(head) < len(MCAP0_MAGIC):
+            state.truncated = True  # killed before the header made it to disk
+            state.error = f"{len(head)} bytes"
+            return
+        if head != MCAP0_MAGIC:
+            raise RecordingError(f"{path} is not an MCAP file (magic {head!r})")
+        stream.seek(0)
         reader = StreamReader(
             stream, validate_crcs=validate_crcs, record_size_limit=_RECORD_SIZE_LIMIT
         )
@@ -359,9 +378,6 @@ def _raw_records(path: str | Path, state: ReadState, validate_crcs: bool = True)
             except StopIteration:
                 return
             except _READ_ERRORS as exc:
-                if isinstance(exc, McapError) and "invalid magic" in str(exc) and state is not None:
-                    if stream.tell() <= 8:
-                        raise RecordingError(f"{path} is not an MCAP file") from None
                 state.truncated = True
                 state.error = f"{type(exc).__name__}: {exc}"
                 return
@@ -390,7 +406,7 @@ def iter_records(
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     wanted: dict[int, bool] = {}
-    for record in _raw_records(path, state):
+    for record in raw_records(path, state):
         if isinstance(record, Message):
             channel = channels.get(record.channel_id)
             if channel is None or not wanted[record.channel_id]:
@@ -442,7 +458,7 @@ def read_metadata(path: str | Path, state: ReadState | None = None) -> dict[str,
     """Every metadata record by name (the last one wins on a repeated name)."""
     state = state if state is not None else ReadState()
     out: dict[str, dict[str, str]] = {}
-    for record in _raw_records(path, state, validate_crcs=False):
+    for record in raw_records(path, state, validate_crcs=False):
         if isinstance(record, Metadata):
             out[record.name] = dict(record.metadata)
     return out
@@ -479,7 +495,7 @@ def summarize(path: str | Path) -> FileSummary:
     out = FileSummary()
     schemas: dict[int, Schema] = {}
     by_id: dict[int, ChannelInfo] = {}
-    for record in _raw_records(path, out.state):
+    for record in raw_records(path, out.state):
         if isinstance(record, Message):
             info = by_id.get(record.channel_id)
             if info is None:
@@ -491,7 +507,7 @@ def summarize(path: str | Path) -> FileSummary:
             out.end_ns = t if out.end_ns is None else max(out.end_ns, t)
         elif isinstance(record, Schema):
             schemas[record.id] = record
-        elif isinstance(record, Channel):
+        elif isinstance(record, Channel) and record.id not in by_id:
             schema = schemas.get(record.schema_id)
             info = ChannelInfo(
                 topic=record.topic,
@@ -510,3 +526,42 @@ def summarize(path: str | Path) -> FileSummary:
 def read_channels(path: str | Path) -> dict[str, ChannelInfo]:
     """topic -> channel info (schema name/encoding/data, message encoding, message count)."""
     return summarize(path).channels
+
+
+class SeqGaps:
+    """Missing sequence numbers per topic, from the `seq` field of the messages.
+
+    A jump forward counts the skipped numbers as gaps; a late arrival fills one back in
+    (counted as reordered); a big jump back is a publisher restart (counted, not a gap).
+    """
+
+    RESTART_BACK = 1000
+
+    def __init__(self) -> None:
+        self._last: dict[str, int] = {}
+        self.gaps: dict[str, int] = {}
+        self.reordered: dict[str, int] = {}
+        self.restarts: dict[str, int] = {}
+
+    def see(self, topic: str, seq: int) -> None:
+        last = self._last.get(topic)
+        if last is None:
+            self._last[topic] = seq
+            self.gaps.setdefault(topic, 0)
+            return
+        if seq == last + 1:
+            self._last[topic] = seq
+        elif seq > last + 1:
+            self.gaps[topic] = self.gaps.get(topic, 0) + (seq - last - 1)
+            self._last[topic] = seq
+        elif last - seq > self.RESTART_BACK or seq == 0:
+            self.restarts[topic] = self.restarts.get(topic, 0) + 1
+            self._last[topic] = seq
+        else:
+            self.reordered[topic] = self.reordered.get(topic, 0) + 1
+            if self.gaps.get(topic, 0) > 0:
+                self.gaps[topic] -= 1
+
+    @property
+    def total(self) -> int:
+        return sum(self.gaps.values())

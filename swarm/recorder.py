@@ -1,0 +1,401 @@
+"""`swarm record`: everything on swarm/<fleet>/** into an MCAP file.
+
+The Zenoh callback only stamps the receive time and enqueues (an unbounded SimpleQueue: put
+never blocks, so the session is never stalled and nothing is dropped here); one writer thread
+does the rest:
+- log_time = receive time, publish_time = the message's own stamp (`stamp_ns`, or `issued_ns`
+  for commands; the receive time when it has neither), read with a partial msgspec decode;
+- missing sequence numbers are counted per topic (the `seq` field of states and control
+  reports): printed in the summary at exit and stored as metadata "recorder_summary";
+- a DesignRecord becomes metadata "design" too (RunWriter does that), and is kept to draw the
+  formation's edges in the Foxglove extras derived from the truth (swarm/foxglove.py);
+- `--scenario FILE` adds metadata "scenario" with the TOML text.
+
+SIGINT/SIGTERM finish the file cleanly; a SIGKILL loses at most the last ~chunk_flush_s
+(`swarm recover` makes such a file valid). An existing --out is never clobbered: a restarted
+recorder writes run.1.mcap, run.2.mcap, ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import queue
+import signal
+import socket
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import zenoh
+
+from swarm import keys
+from swarm.errors import RecordingError, WireError
+from swarm.foxglove import VizBuilder
+from swarm.mcap_io import (
+    SCENARIO_METADATA,
+    RunWriter,
+    SeqGaps,
+    fleet_of_topic,
+    message_type_for_key,
+)
+from swarm.messages import DesignRecord, TruthFrame, decode
+from swarm.transport import ZenohOptions, add_zenoh_args, declare_alive, open_session
+
+__all__ = ["Recorder", "RecorderSummary", "next_free_path", "main", "SUMMARY_METADATA"]
+
+SUMMARY_METADATA = "recorder_summary"
+_STOP = object()
+_DRAIN_PERIOD_S = 0.005
+
+
+class _Stamp(msgspec.Struct):
+    """The top-level fields the recorder needs; everything else is skipped by the decoder."""
+
+    stamp_ns: int | None = None
+    issued_ns: int | None = None
+    seq: int | None = None
+
+
+_stamp_decoder = msgspec.json.Decoder(_Stamp)
+
+
+def next_free_path(path: str | Path) -> Path:
+    """path itself if it does not exist, else the first free run.1.mcap, run.2.mcap, ..."""
+    path = Path(path)
+    if not path.exists():
+        return path
+    stem, suffix = path.stem, path.suffix or ".mcap"
+    for n in range(1, 100_000):
+        candidate = path.with_name(f"{stem}.{n}{suffix}")
+        if not candidate.exists():
+            return candidate
+    raise RecordingError(f"no free file name next to {path}")
+
+
+@dataclass
+class RecorderSummary:
+    path: str
+    fleet: str
+    messages: int = 0
+    duration_s: float = 0.0
+    max_queue: int = 0
+    process_cpu_s: float = 0.0  # CPU time of this process so far (all threads)
+    topics: dict[str, dict[str, int]] = field(default_factory=dict)
+    error: str = ""
+
+    @property
+    def gaps(self) -> int:
+        return sum(t.get("gaps", 0) for t in self.topics.values())
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "path": self.path,
+            "fleet": self.fleet,
+            "messages": self.messages,
+            "duration_s": round(self.duration_s, 3),
+            "gaps": self.gaps,
+            "max_queue": self.max_queue,
+            "process_cpu_s": round(self.process_cpu_s, 4),
+            "topics": self.topics,
+            "error": self.error,
+        }
+
+    def text(self) -> str:
+        lines = [
+            f"recorded {self.messages} messages in {self.duration_s:.1f} s to {self.path}"
+            f" ({self.gaps} missing by sequence number, max queue {self.max_queue})"
+        ]
+        width = max((len(t) for t in self.topics), default=5)
+        lines.append(f"  {'topic':<{width}}  {'count':>8}  {'gaps':>6}  {'reord':>6}  {'bad':>5}")
+        for topic in sorted(self.topics):
+            t = self.topics[topic]
+            lines.append(
+                f"  {topic:<{width}}  {t['count']:>8}  {t['gaps']:>6}  {t['reordered']:>6}"
+                f"  {t['undecodable']:>5}"
+            )
+        if self.error:
+            lines.append(f"  error: {self.error}")
+        return "\n".join(lines)
+
+
+class Recorder:
+    """Records swarm/<fleet>/** of an open session into `out` (never overwriting a file).
+
+    Use as a context manager, or start()/stop(). stop() drains the queue, finishes the file
+    and returns the summary.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        fleet: str,
+        out: str | Path,
+        *,
+        scenario_toml: str | None = None,
+        scenario_path: str | None = None,
+        viz_rate_hz: float = 10.0,
+        chunk_flush_s: float = 1.0,
+        ident: str | None = None,
+        handler: str = "callback",
+        fifo_capacity: int = 100_000,
+    ) -> None:
+        if handler not in ("fifo", "callback"):
+            raise RecordingError(f"handler {handler!r}: use 'fifo' or 'callback'")
+        self.fleet = keys.validate_fleet(fleet)
+        self.session = session
+        self.path = next_free_path(out)
+        self._scenario = (scenario_toml, scenario_path)
+        self._viz = VizBuilder(fleet, rate_hz=viz_rate_hz)
+        self._chunk_flush_s = chunk_flush_s
+        self._ident = ident or str(os.getpid())
+        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._gaps = SeqGaps()
+        self._undecodable: dict[str, int] = {}
+        self._kinds: dict[str, type | None] = {}
+        self._writer: RunWriter | None = None
+        self._thread: threading.Thread | None = None
+        self._rx_thread: threading.Thread | None = None
+        self._rx_stop = threading.Event()
+        self._handler = handler
+        self._fifo_capacity = fifo_capacity
+        self._sub: Any = None
+        self._token: Any = None
+        self._started_ns = 0
+        self._max_queue = 0
+        self.error = ""
+        self.failed = threading.Event()
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def __enter__(self) -> Recorder:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def start(self) -> Path:
+        self._writer = RunWriter(self.path, chunk_flush_s=self._chunk_flush_s)
+        self._started_ns = time.time_ns()
+        self._writer.metadata(
+            "recorder",
+            {
+                "fleet": self.fleet,
+                "started_ns": str(self._started_ns),
+                "host": socket.gethostname(),
+                "pid": str(os.getpid()),
+            },
+        )
+        toml_text, toml_path = self._scenario
+        if toml_text is not None:
+            self._writer.metadata(SCENARIO_METADATA, {"toml": toml_text, "path": toml_path or ""})
+        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
+        self._thread.start()
+        q = self._queue
+        key = keys.fleet_all(self.fleet)
+        if self._handler == "callback":
+
+            def on_sample(sample: zenoh.Sample) -> None:
+                # Only stamp and enqueue: never block or parse inside the Zenoh runtime.
+                q.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns(), sample.kind))
+
+            self._sub = self.session.declare_subscriber(key, on_sample)
+        else:
+            # Zenoh's own FIFO: its threads enqueue without taking the GIL, so a busy writer
+            # thread cannot delay the session's receive path; a receive thread stamps the
+            # samples (0.5 ms polling) and moves them to the queue. Measured no better than the
+            # callback (bench/bench_recorder.py), so it is the alternative, not the default.
+            self._sub = self.session.declare_subscriber(
+                key, zenoh.handlers.FifoChannel(self._fifo_capacity)
+            )
+            self._rx_thread = threading.Thread(target=self._receive, name="mcap-rx", daemon=True)
+            self._rx_thread.start()
+        self._token = declare_alive(self.session, self.fleet, "recorder", self._ident)
+        return self.path
+
+    def stop(self) -> RecorderSummary:
+        if self._rx_thread is not None:
+            self._rx_stop.set()
+            self._rx_thread.join()  # it drains what Zenoh already holds before it returns
+            self._rx_thread = None
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+        if self._thread is not None:
+            self._queue.put(_STOP)
+            self._thread.join()
+            self._thread = None
+        summary = self.summary()
+        if self._writer is not None:
+            try:
+                self._writer.metadata(SUMMARY_METADATA, {"json": json.dumps(summary.to_dict())})
+            except RecordingError:
+                pass  # the writer already failed; the summary still prints
+            self._writer.close()
+            self._writer = None
+        return summary
+
+    def summary(self) -> RecorderSummary:
+        counts = dict(self._writer.counts) if self._writer is not None else {}
+        topics = {}
+        for topic in sorted(set(counts) | set(self._undecodable)):
+            topics[topic] = {
+                "count": counts.get(topic, 0),
+                "gaps": self._gaps.gaps.get(topic, 0),
+                "reordered": self._gaps.reordered.get(topic, 0),
+                "restarts": self._gaps.restarts.get(topic, 0),
+                "undecodable": self._undecodable.get(topic, 0),
+            }
+        return RecorderSummary(
+            path=str(self.path),
+            fleet=self.fleet,
+            messages=sum(counts.values()),
+            duration_s=(time.time_ns() - self._started_ns) / 1e9 if self._started_ns else 0.0,
+            max_queue=self._max_queue,
+            process_cpu_s=time.process_time(),
+            topics=topics,
+            error=self.error,
+        )
+
+    # -- the receive and writer threads --------------------------------------------------------
+
+    def _receive(self) -> None:
+        sub, q = self._sub, self._queue
+        idle_s = 0.0005
+        while True:
+            sample = sub.try_recv()
+            if sample is None:
+                if self._rx_stop.is_set():
+                    return
+                time.sleep(idle_s)  # recv() would block holding the subscriber (no undeclare)
+                continue
+            q.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns(), sample.kind))
+
+    def _run(self) -> None:
+        assert self._writer is not None
+        writer = self._writer
+        q = self._queue
+        try:
+            while True:
+                # Wake up every few ms and drain everything, rather than once per sample: a
+                # blocked get() woken by every put() costs a thread switch per message.
+                depth = q.qsize()
+                if depth > self._max_queue:
+                    self._max_queue = depth
+                while True:
+                    try:
+                        item = q.get_nowait()
+                    except queue.Empty:
+                        break
+                    if item is _STOP:
+                        return
+                    self._handle(writer, *item)
+                writer.tick()
+                time.sleep(_DRAIN_PERIOD_S)
+        except Exception as exc:  # a failing disk must end the recording loudly
+            self.error = f"{type(exc).__name__}: {exc}"
+            self.failed.set()
+
+    def _handle(self, writer: RunWriter, key: str, payload: bytes, recv_ns: int, kind: Any) -> None:
+        if kind != zenoh.SampleKind.PUT:
+            return
+        try:
+            head = _stamp_decoder.decode(payload)
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            head = _Stamp()
+            self._undecodable[key] = self._undecodable.get(key, 0) + 1
+        stamp = head.stamp_ns if head.stamp_ns is not None else head.issued_ns
+        writer.write(key, payload, recv_ns, stamp if stamp is not None else recv_ns)
+        if head.seq is not None:
+            self._gaps.see(key, head.seq)
+        try:
+            kind_type = self._kinds[key]
+        except KeyError:
+            kind_type = self._kinds[key] = message_type_for_key(key)
+        if kind_type is DesignRecord:
+            try:
+                self._viz.set_design(decode(payload, DesignRecord))
+            except WireError:
+                self._undecodable[key] = self._undecodable.get(key, 0) + 1
+        elif kind_type is TruthFrame:
+            try:
+                truth = decode(payload, TruthFrame)
+            except WireError:
+                self._undecodable[key] = self._undecodable.get(key, 0) + 1
+                return
+            fleet = fleet_of_topic(key) or self.fleet
+            if fleet != self._viz.fleet:
+                self._viz.fleet = fleet
+            for viz_key, viz_payload in self._viz.from_truth(truth):
+                writer.write(viz_key, viz_payload, recv_ns, truth.stamp_ns)
+
+
+def main(argv: list[str]) -> int:
+    """`swarm record --fleet F --out FILE [--scenario TOML] [zenoh args]`."""
+    parser = argparse.ArgumentParser(prog="swarm record", description=__doc__.split("\n")[0])
+    parser.add_argument("--fleet", required=True)
+    parser.add_argument("--out", required=True, type=Path, help="MCAP file (never overwritten)")
+    parser.add_argument("--scenario", type=Path, help="scenario TOML to store as metadata")
+    parser.add_argument(
+        "--viz-rate", type=float, default=10.0, help="Foxglove extras per second (0: none)"
+    )
+    parser.add_argument("--chunk-flush", type=float, default=1.0, help="max seconds per chunk")
+    parser.add_argument("--duration", type=float, help="stop after this many seconds")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    parser.add_argument(
+        "--handler",
+        choices=("fifo", "callback"),
+        default="callback",
+        help="a Python callback that only enqueues (default), or Zenoh's FIFO + a receive thread",
+    )
+    add_zenoh_args(parser)
+    args = parser.parse_args(argv)
+    keys.validate_fleet(args.fleet)
+    toml_text = None
+    if args.scenario is not None:
+        try:
+            toml_text = args.scenario.read_text()
+        except OSError as exc:
+            raise RecordingError(f"--scenario {args.scenario}: {exc}") from None
+
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    opts = ZenohOptions.from_args(args)
+    with open_session(opts) as session:
+        recorder = Recorder(
+            session,
+            args.fleet,
+            args.out,
+            scenario_toml=toml_text,
+            scenario_path=str(args.scenario) if args.scenario else None,
+            viz_rate_hz=args.viz_rate,
+            chunk_flush_s=args.chunk_flush,
+            handler=args.handler,
+        )
+        path = recorder.start()
+        print(f"recording {keys.fleet_all(args.fleet)} -> {path}", flush=True)
+        deadline = None if args.duration is None else time.monotonic() + args.duration
+        while not stop.is_set() and not recorder.failed.is_set():
+            left = 0.2 if deadline is None else min(0.2, deadline - time.monotonic())
+            if left <= 0:
+                break
+            stop.wait(left)
+        summary = recorder.stop()
+    if args.json:
+        print(json.dumps(summary.to_dict(), indent=2), flush=True)
+    else:
+        print(summary.text(), flush=True)
+    if summary.error:
+        print(f"swarm record: {summary.error}", file=sys.stderr)
+        return 1
+    return 0

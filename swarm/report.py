@@ -1,0 +1,679 @@
+"""`swarm report FILE [--json]`: the metrics of a recorded run (report.json).
+
+Everything is measured from the recording itself:
+- the design (shape p*, edges with d_k*, motion, scaling) from the swarm/<fleet>/ground/design
+  channel, else from the MCAP metadata "design";
+- the formation from the ground truth (swarm/<fleet>/plant/truth; t = seconds since t0, null
+  before the start, positions in world NED, 2D scenarios in the north-east plane with scenario
+  x = north, y = east): e_k(t) = ||z_k(t)|| - (1 + s(t)) d_k*;
+- the loop from the agents' control reports (absent in a one-process simulation: null values);
+- message counts and missing sequence numbers per topic.
+
+The mission is the truth with t >= 0, up to the first stop/land command after the start (when
+one is recorded). "The last half of the run" is t >= t_first + (t_last - t_first) / 2 of it.
+Measured angular velocity: the rotation of the formation's relative vectors z_k between
+consecutive truth frames (the best-fit rotation of the unit vectors: atan2 of the summed cross
+and dot products in 2D, Kabsch in 3D), summed over the last half and divided by its duration.
+2D sign: positive from axis 1 (north) toward axis 2 (east), as in the scenario.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import numpy as np
+
+from swarm import scaling
+from swarm.errors import RecordingError, WireError
+from swarm.mcap_io import (
+    DESIGN_METADATA,
+    ReadState,
+    SeqGaps,
+    iter_records,
+    message_type_for_key,
+    read_metadata,
+)
+from swarm.messages import (
+    AgentState,
+    AgentStatus,
+    ControlReport,
+    DesignRecord,
+    FleetCommand,
+    TruthFrame,
+    decode,
+)
+
+__all__ = ["RunData", "load_run", "load_design", "build_report", "format_report", "main"]
+
+
+class _Head(msgspec.Struct):
+    seq: int | None = None
+
+
+class _Nb(msgspec.Struct):
+    agent_id: int
+    seq: int
+    stamp_ns: int
+
+
+class _Timing(msgspec.Struct):
+    period_s: float = 0.0
+    jitter_s: float = 0.0
+    compute_s: float = 0.0
+    data_age_s: float = 0.0
+    deadline_missed: bool = False
+
+
+class _ControlHead(msgspec.Struct):
+    """What the report reads of a ControlReport (the rest is skipped by the decoder)."""
+
+    agent_id: int
+    seq: int
+    stamp_ns: int
+    t_s: float | None = None
+    neighbours: list[_Nb] = []
+    timing: _Timing = msgspec.field(default_factory=_Timing)
+    holding: bool = False
+
+
+_head_dec = msgspec.json.Decoder(_Head)
+_control_dec = msgspec.json.Decoder(_ControlHead)
+
+
+@dataclass
+class AgentLoop:
+    seq: list[int] = field(default_factory=list)
+    stamp_ns: list[int] = field(default_factory=list)
+    t_s: list[float] = field(default_factory=list)
+    period_s: list[float] = field(default_factory=list)
+    compute_s: list[float] = field(default_factory=list)
+    data_age_s: list[float] = field(default_factory=list)
+    missed: list[bool] = field(default_factory=list)
+    neighbour_age_s: list[float] = field(default_factory=list)
+
+
+@dataclass
+class RunData:
+    """What one pass over a run file gathers for the report and the plot."""
+
+    path: str
+    design: DesignRecord | None = None
+    ids: list[int] = field(default_factory=list)
+    truth_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    truth_stamp_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    truth_pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))
+    loops: dict[int, AgentLoop] = field(default_factory=dict)
+    state_latency_ns: list[int] = field(default_factory=list)
+    counts: dict[str, int] = field(default_factory=dict)
+    undecodable: dict[str, int] = field(default_factory=dict)
+    gaps: SeqGaps = field(default_factory=SeqGaps)
+    first_log_ns: int | None = None
+    last_log_ns: int | None = None
+    t0_ns: int | None = None
+    end_ns: int | None = None  # the first stop/land command after the start, if any
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    read_state: ReadState = field(default_factory=ReadState)
+    warnings: list[str] = field(default_factory=list)
+
+
+def _design_from_metadata(meta: dict[str, dict[str, str]]) -> DesignRecord | None:
+    record = meta.get(DESIGN_METADATA)
+    if not record or "json" not in record:
+        return None
+    try:
+        return decode(record["json"], DesignRecord)
+    except WireError:
+        return None
+
+
+def load_design(path: str | Path) -> DesignRecord | None:
+    """The last DesignRecord on a ground/design channel, else the metadata "design"."""
+    design = None
+    for rec in iter_records(path, lambda t: message_type_for_key(t) is DesignRecord):
+        try:
+            design = decode(rec.data, DesignRecord)
+        except WireError:
+            continue
+    return design if design is not None else _design_from_metadata(read_metadata(path))
+
+
+def load_run(path: str | Path) -> RunData:
+    """One pass over the file (complete or truncated)."""
+    run = RunData(path=str(path))
+    frames: list[TruthFrame] = []
+    for rec in iter_records(path, state=run.read_state):
+        topic = rec.topic
+        run.counts[topic] = run.counts.get(topic, 0) + 1
+        if run.first_log_ns is None or rec.log_time_ns < run.first_log_ns:
+            run.first_log_ns = rec.log_time_ns
+        if run.last_log_ns is None or rec.log_time_ns > run.last_log_ns:
+            run.last_log_ns = rec.log_time_ns
+        kind = message_type_for_key(topic)
+        try:
+            if kind is TruthFrame:
+                frames.append(decode(rec.data, TruthFrame))
+            elif kind is ControlReport:
+                c = _control_dec.decode(rec.data)
+                run.gaps.see(topic, c.seq)
+                _add_control(run, c)
+            elif kind is AgentState:
+                run.state_latency_ns.append(rec.log_time_ns - rec.publish_time_ns)
+                head = _head_dec.decode(rec.data)
+                if head.seq is not None:
+                    run.gaps.see(topic, head.seq)
+            elif kind is DesignRecord:
+                run.design = decode(rec.data, DesignRecord)
+            elif kind is FleetCommand:
+                cmd = decode(rec.data, FleetCommand)
+                if cmd.kind == "start" and cmd.t0_ns is not None:
+                    run.t0_ns = cmd.t0_ns
+                    run.end_ns = None
+                elif cmd.kind in ("stop", "land") and run.t0_ns is not None:
+                    if run.end_ns is None and cmd.issued_ns > run.t0_ns:
+                        run.end_ns = cmd.issued_ns
+            elif kind is AgentStatus:
+                status = decode(rec.data, AgentStatus)
+                if run.t0_ns is None and status.mission_t0_ns is not None:
+                    run.t0_ns = status.mission_t0_ns
+        except (WireError, msgspec.DecodeError, msgspec.ValidationError):
+            run.undecodable[topic] = run.undecodable.get(topic, 0) + 1
+    run.metadata = read_metadata(path)
+    if run.design is None:
+        run.design = _design_from_metadata(run.metadata)
+    if run.read_state.truncated:
+        run.warnings.append(f"file is truncated ({run.read_state.error}); run `swarm recover`")
+    _stack_truth(run, frames)
+    return run
+
+
+def _add_control(run: RunData, c: _ControlHead) -> None:
+    loop = run.loops.setdefault(c.agent_id, AgentLoop())
+    loop.seq.append(c.seq)
+    loop.stamp_ns.append(c.stamp_ns)
+    loop.t_s.append(math.nan if c.t_s is None else c.t_s)
+    loop.period_s.append(c.timing.period_s)
+    loop.compute_s.append(c.timing.compute_s)
+    loop.data_age_s.append(c.timing.data_age_s)
+    loop.missed.append(c.timing.deadline_missed)
+    for nb in c.neighbours:
+        loop.neighbour_age_s.append((c.stamp_ns - nb.stamp_ns) / 1e9)
+
+
+def _stack_truth(run: RunData, frames: list[TruthFrame]) -> None:
+    """The mission part of the truth: 0 <= t, and before the stop/land command if recorded."""
+    started = [f for f in frames if f.t is not None and f.t >= 0.0]
+    if run.end_ns is not None:
+        before = len(started)
+        started = [f for f in started if f.stamp_ns <= run.end_ns]
+        if len(started) < before:
+            run.warnings.append(
+                f"{before - len(started)} truth frames after the stop command are not the mission"
+            )
+    if not started:
+        if frames:
+            run.warnings.append("truth has no frame after the start (t is null throughout)")
+        return
+    started.sort(key=lambda f: f.t)
+    ids = sorted(v.id for v in started[0].vehicles)
+    rows, times, stamps = [], [], []
+    skipped = repeated = 0
+    for f in started:
+        if times and f.t <= times[-1]:
+            repeated += 1  # same mission time twice: keep the first (no zero-length steps)
+            continue
+        by_id = {v.id: v.position for v in f.vehicles}
+        if sorted(by_id) != ids:
+            skipped += 1
+            continue
+        rows.append([(list(by_id[i]) + [0.0, 0.0, 0.0])[:3] for i in ids])
+        times.append(f.t)
+        stamps.append(f.stamp_ns)
+    if skipped:
+        run.warnings.append(f"{skipped} truth frames with a different vehicle set were skipped")
+    if repeated:
+        run.warnings.append(f"{repeated} truth frames repeating a mission time were skipped")
+    run.ids = ids
+    run.truth_t = np.asarray(times, dtype=float)
+    run.truth_stamp_ns = np.asarray(stamps, dtype=np.int64)
+    run.truth_pos = np.asarray(rows, dtype=float)
+
+
+# --- metrics --------------------------------------------------------------------------------
+
+
+def _pct(values: list[float] | np.ndarray, q: float, scale: float = 1.0) -> float | None:
+    arr = np.asarray(values, dtype=float)
+    arr = arr[np.isfinite(arr)]
+    if arr.size == 0:
+        return None
+    return float(np.percentile(arr, q)) * scale
+
+
+def _f(x: Any) -> float | None:
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+@dataclass
+class Geometry:
+    """The truth turned into edge quantities, all over the mission-time samples."""
+
+    t: np.ndarray  # (K,)
+    lengths: np.ndarray  # (K, E) ||z_k||
+    desired: np.ndarray  # (K, E) d_k(t)
+    errors: np.ndarray  # (K, E) e_k
+    z: np.ndarray  # (K, E, 3) z_k = p_tail - p_head, NED
+    scale: np.ndarray  # (K,) 1 + s(t)
+    d_star: np.ndarray  # (E,)
+    steady: np.ndarray  # (K,) bool, the last half
+
+
+def edge_geometry(run: RunData) -> Geometry | None:
+    """Edge lengths, desired distances and errors from the truth, or None if not computable."""
+    design = run.design
+    if design is None or run.truth_pos.shape[0] == 0:
+        return None
+    index = {ident: i for i, ident in enumerate(run.ids)}
+    used = {e.tail for e in design.edges} | {e.head for e in design.edges}
+    missing = sorted(used - set(index))
+    if missing:
+        run.warnings.append(f"design agents {missing} are not in the truth")
+        return None
+    tails = np.array([index[e.tail] for e in design.edges])
+    heads = np.array([index[e.head] for e in design.edges])
+    d_star = np.array([e.distance for e in design.edges], dtype=float)
+    t = run.truth_t
+    z = run.truth_pos[:, tails, :] - run.truth_pos[:, heads, :]
+    lengths = np.linalg.norm(z, axis=2)
+    scale = np.asarray(scaling.scale_of_t(design.scaling, t), dtype=float).reshape(t.shape)
+    desired = scale[:, None] * d_star[None, :]
+    half = t[0] + (t[-1] - t[0]) / 2.0
+    return Geometry(
+        t=t,
+        lengths=lengths,
+        desired=desired,
+        errors=lengths - desired,
+        z=z,
+        scale=scale,
+        d_star=d_star,
+        steady=t >= half,
+    )
+
+
+def _rotation_steps(z: np.ndarray, dims: int) -> np.ndarray:
+    """Per step between consecutive frames, the best-fit rotation of the unit edge vectors.
+
+    2D: (K-1,) signed angle in the north-east plane; 3D: (K-1, 3) rotation vectors (NED).
+    """
+    u = z / np.linalg.norm(z, axis=2, keepdims=True)
+    a, b = u[:-1], u[1:]
+    if dims == 2:
+        cross = np.sum(a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0], axis=1)
+        dot = np.sum(a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1], axis=1)
+        return np.arctan2(cross, dot)
+    out = np.zeros((a.shape[0], 3))
+    for k in range(a.shape[0]):
+        h = a[k].T @ b[k]  # sum of a_i b_i^T
+        uu, _, vt = np.linalg.svd(h)
+        sign = np.sign(np.linalg.det(vt.T @ uu.T)) or 1.0
+        r = vt.T @ np.diag([1.0, 1.0, sign]) @ uu.T  # b ~ R a
+        angle = math.acos(max(-1.0, min(1.0, (np.trace(r) - 1.0) / 2.0)))
+        if angle < 1e-12:
+            continue
+        axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+        out[k] = axis / (2.0 * math.sin(angle)) * angle
+    return out
+
+
+def _formation(run: RunData, geo: Geometry, settle_tol_m: float | None) -> dict[str, Any]:
+    design = run.design
+    assert design is not None
+    abs_e = np.abs(geo.errors)
+    worst = abs_e.max(axis=1)
+    steady = geo.steady
+    tol = settle_tol_m if settle_tol_m is not None else 0.02 * float(geo.d_star.min())
+    above = np.nonzero(worst > tol)[0]
+    if above.size == 0:
+        settling = float(geo.t[0])
+    elif above[-1] + 1 < geo.t.size:
+        settling = float(geo.t[above[-1] + 1])
+    else:
+        settling = None
+
+    # Angular velocity and centroid over the steps that lie in the last half.
+    step_in = steady[1:] & steady[:-1]
+    dt = np.diff(geo.t)
+    span = float(np.sum(dt[step_in]))
+    dims = design.dims
+    steps = _rotation_steps(geo.z, dims) if geo.t.size > 1 else np.zeros(0)
+    w_design = design.angular_velocity
+    if dims == 2:
+        w_design_val: Any = float(w_design if not isinstance(w_design, list) else w_design[-1])
+        measured: Any = float(np.sum(steps[step_in]) / span) if span > 0 else None
+        w_nominal = w_design_val
+    else:
+        w_vec = np.asarray(w_design if isinstance(w_design, list) else [0, 0, w_design], float)
+        w_design_val = [float(x) for x in w_vec]
+        w_nominal = float(np.linalg.norm(w_vec))
+        measured = None
+        if span > 0:
+            vec = np.sum(steps[step_in], axis=0) / span
+            measured = float(np.linalg.norm(vec))
+    # Constant mu_omega makes the rate w / (1 + s(t)) (NOTES.md 7) unless compensated.
+    mid_scale = (geo.scale[1:] + geo.scale[:-1]) / 2.0
+    if span > 0:
+        factor = 1.0 if design.scale_compensated_rotation else 1.0 / mid_scale[step_in]
+        expected = float(np.sum(w_nominal * factor * dt[step_in]) / span)
+    else:
+        expected = None
+
+    centroid = run.truth_pos.mean(axis=1)
+    vel = np.diff(centroid, axis=0) / dt[:, None] if geo.t.size > 1 else np.zeros((0, 3))
+    v_design = np.asarray(design.velocity, dtype=float)
+    speeds = np.linalg.norm(vel[step_in], axis=1) if span > 0 else np.zeros(0)
+
+    measured_scale = np.sum(geo.lengths * geo.d_star, axis=1) / float(np.sum(geo.d_star**2))
+    scale_err = measured_scale - geo.scale
+    return {
+        "steady_state_max_abs_error_m": float(abs_e[steady].max()),
+        "rms_error_m": float(np.sqrt(np.mean(geo.errors[steady] ** 2))),
+        "max_abs_error_m": float(abs_e.max()),
+        "initial_max_abs_error_m": float(worst[0]),
+        "final_max_abs_error_m": float(worst[-1]),
+        "settling_time_s": settling,
+        "settling_threshold_m": tol,
+        "steady_state_from_s": float(geo.t[steady][0]),
+        "per_edge_steady_state_max_abs_error_m": {
+            f"{e.id}:{e.tail}-{e.head}": float(abs_e[steady, k].max())
+            for k, e in enumerate(design.edges)
+        },
+        "angular_velocity_rad_s": {
+            "design": w_design_val,
+            "expected_mean": expected,
+            "measured": measured,
+            "scale_compensated": design.scale_compensated_rotation,
+        },
+        "centroid_velocity": {
+            "design_body_m_s": [float(x) for x in v_design],
+            "design_speed_m_s": float(np.linalg.norm(v_design)),
+            "measured_speed_m_s": float(np.mean(speeds)) if speeds.size else None,
+            "measured_mean_velocity_ned_m_s": [float(x) for x in np.mean(vel[step_in], axis=0)]
+            if speeds.size
+            else None,
+        },
+        "scale": {
+            "kind": type(design.scaling).__name__.removeprefix("Scaling").lower(),
+            "steady_state_max_abs_error": float(np.max(np.abs(scale_err[steady]))),
+            "rms_error": float(np.sqrt(np.mean(scale_err[steady] ** 2))),
+            "max_abs_error": float(np.max(np.abs(scale_err))),
+            "design_min": float(geo.scale.min()),
+            "design_max": float(geo.scale.max()),
+            "measured_min": float(measured_scale.min()),
+            "measured_max": float(measured_scale.max()),
+        },
+    }
+
+
+def _design_from_scenario(scenario: Any, run: RunData) -> DesignRecord | None:
+    """The design of a swarm.scenario.Scenario, when the recording holds none (the formation
+    core designs it the way the ground station does)."""
+    if not hasattr(scenario, "positions_m"):
+        return None
+    from swarm.errors import SwarmError
+
+    try:
+        from swarm.design import design_formation
+        from swarm.plan import make_design_record
+
+        design = make_design_record(scenario, design_formation(scenario), "report")
+    except (ImportError, SwarmError) as exc:
+        run.warnings.append(f"no recorded design, and the scenario's cannot be made: {exc}")
+        return None
+    run.warnings.append("no recorded design: using the scenario's (designed again here)")
+    return design
+
+
+def _no_formation() -> dict[str, Any]:
+    """The formation keys with null values (no design or no truth): consumers can still .get."""
+    return {
+        "steady_state_max_abs_error_m": None,
+        "rms_error_m": None,
+        "max_abs_error_m": None,
+        "initial_max_abs_error_m": None,
+        "final_max_abs_error_m": None,
+        "settling_time_s": None,
+        "settling_threshold_m": None,
+        "steady_state_from_s": None,
+        "per_edge_steady_state_max_abs_error_m": {},
+        "angular_velocity_rad_s": {
+            "design": None,
+            "expected_mean": None,
+            "measured": None,
+            "scale_compensated": None,
+        },
+        "centroid_velocity": {
+            "design_body_m_s": None,
+            "design_speed_m_s": None,
+            "measured_speed_m_s": None,
+            "measured_mean_velocity_ned_m_s": None,
+        },
+        "scale": None,
+    }
+
+
+def _loop(run: RunData) -> dict[str, Any]:
+    rates, missed, total = [], 0, 0
+    compute, age, nb_age, periods = [], [], [], []
+    per_agent = {}
+    for ident, loop in sorted(run.loops.items()):
+        t_s = np.asarray(loop.t_s, dtype=float)
+        running = np.isfinite(t_s)
+        stamps = np.asarray(loop.stamp_ns, dtype=np.int64)[running]
+        seqs = np.asarray(loop.seq, dtype=np.int64)[running]
+        rate = None
+        if stamps.size >= 2 and stamps[-1] > stamps[0]:
+            # Ticks by sequence number, so a report the recording missed does not count as a
+            # slower loop (a restart, where seq goes back, falls back to counting reports).
+            ticks = seqs[-1] - seqs[0] if np.all(np.diff(seqs) > 0) else stamps.size - 1
+            rate = float(ticks) / ((stamps[-1] - stamps[0]) / 1e9)
+            rates.append(rate)
+        m = np.asarray(loop.missed, dtype=bool)[running]
+        missed += int(m.sum())
+        total += int(m.size)
+        compute += list(np.asarray(loop.compute_s)[running])
+        age += list(np.asarray(loop.data_age_s)[running])
+        periods += list(np.asarray(loop.period_s)[running][1:])
+        nb_age += loop.neighbour_age_s
+        per_agent[str(ident)] = {
+            "reports": len(loop.stamp_ns),
+            "running_reports": int(running.sum()),
+            "rate_hz": _f(rate),
+            "deadline_missed": int(m.sum()),
+        }
+    wire = run.state_latency_ns
+    return {
+        "agents_reporting": len(run.loops),
+        "rate_hz_min": _f(min(rates)) if rates else None,
+        "rate_hz_median": _f(float(np.median(rates))) if rates else None,
+        "deadline_miss_ratio": (missed / total) if total else None,
+        # neighbour-state stamp -> control instant (what the law saw), else wire latency
+        "latency_ms": {
+            "p50": _pct(nb_age, 50, 1e3) if nb_age else _pct(wire, 50, 1e-6),
+            "p99": _pct(nb_age, 99, 1e3) if nb_age else _pct(wire, 99, 1e-6),
+            "source": "neighbour_stamp_to_control" if nb_age else ("state_wire" if wire else None),
+        },
+        "data_age_ms": {"p50": _pct(age, 50, 1e3), "p99": _pct(age, 99, 1e3)},
+        "state_wire_latency_ms": {"p50": _pct(wire, 50, 1e-6), "p99": _pct(wire, 99, 1e-6)},
+        "compute_ms": {"p50": _pct(compute, 50, 1e3), "p99": _pct(compute, 99, 1e3)},
+        "period_ms": {"p50": _pct(periods, 50, 1e3), "p99": _pct(periods, 99, 1e3)},
+        "per_agent": per_agent,
+    }
+
+
+def _messages(run: RunData) -> dict[str, dict[str, int]]:
+    return {
+        topic: {
+            "count": count,
+            "gaps": run.gaps.gaps.get(topic, 0),
+            "reordered": run.gaps.reordered.get(topic, 0),
+            "undecodable": run.undecodable.get(topic, 0),
+        }
+        for topic, count in sorted(run.counts.items())
+    }
+
+
+def build_report(
+    mcap_path: str | Path,
+    scenario: Any = None,
+    *,
+    settle_tol_m: float | None = None,
+    run: RunData | None = None,
+) -> dict[str, Any]:
+    """The report.json of a run (docs/design.md keys, and more).
+
+    scenario: optional; a DesignRecord replaces the recorded design; a swarm.scenario.Scenario
+    names the run and supplies the design only when none was recorded (the recording's design
+    is authoritative). A run without a design or
+    without truth gets the formation keys with null values, and a warning.
+    """
+    run = run if run is not None else load_run(mcap_path)
+    if isinstance(scenario, DesignRecord):
+        run.design = scenario
+    elif run.design is None and scenario is not None:
+        run.design = _design_from_scenario(scenario, run)
+    design = run.design
+    name = design.scenario if design is not None else None
+    if scenario is not None and not isinstance(scenario, DesignRecord):
+        name = getattr(scenario, "name", None) or name
+    if design is None:
+        run.warnings.append("no design in the recording (ground/design channel or metadata)")
+    geo = edge_geometry(run)
+    if geo is None and run.truth_pos.shape[0] == 0:
+        run.warnings.append("no ground truth after the start: formation metrics are null")
+    formation = _formation(run, geo, settle_tol_m) if geo is not None else _no_formation()
+    if geo is not None:
+        duration = float(geo.t[-1] - min(geo.t[0], 0.0))
+    elif run.first_log_ns is not None and run.last_log_ns is not None:
+        duration = (run.last_log_ns - run.first_log_ns) / 1e9
+    else:
+        duration = 0.0
+    n_agents = len(design.positions) if design is not None else len(run.ids) or len(run.loops)
+    messages = _messages(run)
+    recorder = run.metadata.get("recorder_summary")
+    return _jsonable(
+        {
+            "scenario": name,
+            "file": str(mcap_path),
+            "agents": n_agents,
+            "dims": design.dims if design is not None else None,
+            "duration_s": duration,
+            "t0_ns": run.t0_ns,
+            "truth_frames": int(run.truth_t.size),
+            "formation": formation,
+            "loop": _loop(run),
+            "messages": messages,
+            "messages_total": {
+                "count": sum(m["count"] for m in messages.values()),
+                "gaps": sum(m["gaps"] for m in messages.values()),
+                "undecodable": sum(m["undecodable"] for m in messages.values()),
+            },
+            "recorder": json.loads(recorder["json"]) if recorder and "json" in recorder else None,
+            "truncated": run.read_state.truncated,
+            "warnings": list(dict.fromkeys(run.warnings)),
+        }
+    )
+
+
+def _fmt(x: Any, unit: str = "", digits: int = 4) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, float):
+        return f"{x:.{digits}g}{unit}"
+    return f"{x}{unit}"
+
+
+def format_report(rep: dict[str, Any]) -> str:
+    """A short human summary of a report dict."""
+    lines = [
+        f"scenario {rep['scenario']}: {rep['agents']} agents, {_fmt(rep['duration_s'], ' s')}"
+        f", {rep['truth_frames']} truth frames"
+    ]
+    f = rep["formation"]
+    if f["steady_state_max_abs_error_m"] is not None:
+        w = f["angular_velocity_rad_s"]
+        v = f["centroid_velocity"]
+        s = f["scale"]
+        lines += [
+            "formation (truth):",
+            f"  steady-state max |e| {_fmt(f['steady_state_max_abs_error_m'], ' m')}"
+            f"  (t >= {_fmt(f['steady_state_from_s'], ' s')}), rms {_fmt(f['rms_error_m'], ' m')}",
+            f"  initial max |e| {_fmt(f['initial_max_abs_error_m'], ' m')}, settling time"
+            f" {_fmt(f['settling_time_s'], ' s')} (|e| < {_fmt(f['settling_threshold_m'], ' m')})",
+            f"  angular velocity: design {w['design']}, expected {_fmt(w['expected_mean'])},"
+            f" measured {_fmt(w['measured'])} rad/s",
+            f"  centroid speed: design {_fmt(v['design_speed_m_s'], ' m/s')},"
+            f" measured {_fmt(v['measured_speed_m_s'], ' m/s')}",
+            f"  scale ({s['kind']}): design {_fmt(s['design_min'])}..{_fmt(s['design_max'])},"
+            f" max |measured - design| {_fmt(s['steady_state_max_abs_error'])}",
+        ]
+    loop = rep["loop"]
+    if loop["agents_reporting"]:
+        lat, age = loop["latency_ms"], loop["data_age_ms"]
+        lines += [
+            f"loop ({loop['agents_reporting']} agents): rate min {_fmt(loop['rate_hz_min'], ' Hz')}"
+            f" median {_fmt(loop['rate_hz_median'], ' Hz')}, deadline misses"
+            f" {_fmt(loop['deadline_miss_ratio'])}",
+            f"  latency p50 {_fmt(lat['p50'], ' ms')} p99 {_fmt(lat['p99'], ' ms')},"
+            f" data age p50 {_fmt(age['p50'], ' ms')} p99 {_fmt(age['p99'], ' ms')}",
+        ]
+    else:
+        lines.append("loop: no control reports in the recording")
+    tot = rep["messages_total"]
+    lines.append(
+        f"messages: {tot['count']} on {len(rep['messages'])} topics, {tot['gaps']} missing by"
+        f" sequence number, {tot['undecodable']} undecodable"
+    )
+    for topic, m in rep["messages"].items():
+        if m["gaps"] or m["undecodable"]:
+            lines.append(
+                f"  {topic}: {m['count']} messages, {m['gaps']} gaps, {m['undecodable']} bad"
+            )
+    for w in rep["warnings"]:
+        lines.append(f"warning: {w}")
+    return "\n".join(lines)
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def main(argv: list[str]) -> int:
+    """`swarm report FILE [--json] [-o report.json]`"""
+    parser = argparse.ArgumentParser(prog="swarm report", description=__doc__.split("\n")[0])
+    parser.add_argument("file", type=Path)
+    parser.add_argument("--json", action="store_true", help="print report.json to stdout")
+    parser.add_argument("-o", "--out", type=Path, help="also write the JSON here")
+    parser.add_argument("--settle-tol", type=float, help="settling threshold, m")
+    args = parser.parse_args(argv)
+    if not args.file.exists():
+        raise RecordingError(f"{args.file}: no such file")
+    rep = _jsonable(build_report(args.file, settle_tol_m=args.settle_tol))
+    text = json.dumps(rep, indent=2)
+    if args.out is not None:
+        args.out.write_text(text + "\n")
+    print(text if args.json else format_report(rep))
+    return 0
