@@ -74,7 +74,7 @@ def prepare_mission(path: str | Path, fleet: str, config_id: int | None = None) 
     scenario = load_scenario(path)
     design = design_formation(scenario)
     cid = new_config_id() if config_id is None else int(config_id)
-    record = make_design_record(scenario, design, fleet)
+    record = make_design_record(scenario, design, fleet, stamp_ns=time.time_ns())
     configs = dict(make_agent_configs(scenario, design, fleet, cid))
     _check_shares(record, configs, fleet, cid)
     return Mission(

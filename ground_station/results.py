@@ -4,10 +4,11 @@ Pure data and formatting (no Zenoh), so the tables and the one-line reasons are 
 
 Exit codes (also in `swarm-ground --help`):
     0  success
-    1  anything else (agents not ready in time, transport failure, interrupted run)
+    1  anything else (agents not ready in time, an agent in error, transport failure)
     2  bad scenario or usage (not rigid, degenerate, bad scaling signal, unknown key, bad flag)
     3  refused or missing agents (an upload refused or unanswered, a scenario agent not alive)
     4  a fleet command not acknowledged by every targeted agent (or refused by one)
+    130 interrupted by SIGINT/SIGTERM (see ground_station.app)
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ __all__ = [
     "EXIT_CODES_HELP",
     "GroundError",
     "AgentsMissing",
+    "NoAgents",
     "UploadFailed",
     "CommandNotAcked",
     "NotReady",
@@ -54,7 +56,7 @@ EXIT_NOT_ACKED = 4
 
 EXIT_CODES_HELP = """exit codes:
   0  success
-  1  anything else (agents not ready in time, transport failure, run interrupted)
+  1  anything else (agents not ready in time, an agent in error, transport failure)
   2  bad scenario or usage (not rigid, degenerate, bad scaling signal, bad key/flag)
   3  refused or missing agents (upload refused/unanswered, scenario agent not alive)
   4  a fleet command not acknowledged (or refused) by every targeted agent"""
@@ -84,6 +86,16 @@ class AgentsMissing(GroundError):
         else:
             text = f"agents {ids} missing: no agents {ids} in fleet {fleet!r}"
         super().__init__(text)
+
+
+class NoAgents(GroundError):
+    """No agent alive in the fleet (a command without a scenario found nobody to command)."""
+
+    exit_code = EXIT_AGENTS
+
+    def __init__(self, fleet: str, waited_s: float) -> None:
+        self.fleet = fleet
+        super().__init__(f"no agent alive in fleet {fleet!r} (waited {waited_s:g} s)")
 
 
 class NotReady(GroundError):
@@ -262,7 +274,9 @@ class CommandResult:
 
     def sentence(self, kind: str) -> str:
         if self.result == "refused":
-            return f"agent {self.agent_id} refused {kind}: {self.reason}"
+            # Agents often prefix their reason with the command ("hold: not running"): say it once.
+            reason = self.reason.removeprefix(f"{kind}: ")
+            return f"agent {self.agent_id} refused {kind}: {reason}"
         if self.result == "no ack":
             return f"agent {self.agent_id} did not ack {kind}"
         return f"agent {self.agent_id} acked {kind}"
