@@ -32,19 +32,19 @@ services:
 
   agent1:
     <<: *swarm
-    command: ["python", "-m", "agent_proc", "--fleet", "demo", "--id", "1", "--plant-host", "plant",
+    command: ["python", "-m", "agent_proc", "--fleet", "demo", "--id", "1", "--mavlink-out", "plant:14580",
               "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--no-scouting"]
   agent2:
     <<: *swarm
-    command: ["python", "-m", "agent_proc", "--fleet", "demo", "--id", "2", "--plant-host", "plant",
+    command: ["python", "-m", "agent_proc", "--fleet", "demo", "--id", "2", "--mavlink-out", "plant:14581",
               "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--no-scouting"]
   agent3:
     <<: *swarm
-    command: ["python", "-m", "agent_proc", "--fleet", "demo", "--id", "3", "--plant-host", "plant",
+    command: ["python", "-m", "agent_proc", "--fleet", "demo", "--id", "3", "--mavlink-out", "plant:14582",
               "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--no-scouting"]
   agent4:
     <<: *swarm
-    command: ["python", "-m", "agent_proc", "--fleet", "demo", "--id", "4", "--plant-host", "plant",
+    command: ["python", "-m", "agent_proc", "--fleet", "demo", "--id", "4", "--mavlink-out", "plant:14583",
               "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--no-scouting"]
 
   ground:

@@ -339,7 +339,7 @@ class Recorder:
                 writer.write(viz_key, viz_payload, recv_ns, truth.stamp_ns)
 
 
-def main(argv: list[str]) -> int:
+def build_parser() -> argparse.ArgumentParser:
     """`swarm record --fleet F --out FILE [--scenario TOML] [zenoh args]`."""
     parser = argparse.ArgumentParser(prog="swarm record", description=__doc__.split("\n")[0])
     parser.add_argument("--fleet", required=True)
@@ -358,7 +358,12 @@ def main(argv: list[str]) -> int:
         help="a Python callback that only enqueues (default), or Zenoh's FIFO + a receive thread",
     )
     add_zenoh_args(parser)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str]) -> int:
+    """`swarm record --fleet F --out FILE [--scenario TOML] [zenoh args]`."""
+    args = build_parser().parse_args(argv)
     keys.validate_fleet(args.fleet)
     toml_text = None
     if args.scenario is not None:

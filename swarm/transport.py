@@ -60,6 +60,7 @@ __all__ = [
     "declare_alive",
     "LivelinessWatcher",
     "router_main",
+    "router_parser",
     "AGENT_LEASE_MS",
     "MAX_FUTURE_STAMP_NS",
 ]
@@ -574,15 +575,19 @@ class LivelinessWatcher:
         self._sub.undeclare()
 
 
-def router_main(argv: list[str]) -> int:
-    """`swarm router`: a Zenoh router (a Python session in router mode) for multi-host runs."""
+def router_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="swarm router", description=router_main.__doc__)
     parser.add_argument(
         "--listen", action="append", default=None, help="endpoint (default tcp/0.0.0.0:7447)"
     )
     parser.add_argument("--zenoh-config", metavar="FILE", default=os.environ.get("ZENOH_CONFIG"))
     parser.add_argument("--no-scouting", action="store_true")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def router_main(argv: list[str]) -> int:
+    """`swarm router`: a Zenoh router (a Python session in router mode) for multi-host runs."""
+    args = router_parser().parse_args(argv)
     # A config file keeps its own endpoints unless --listen is given.
     default_listen = [] if args.zenoh_config else ["tcp/0.0.0.0:7447"]
     opts = ZenohOptions(
