@@ -132,7 +132,9 @@ def henneberg_framework(
     side = int(np.ceil(n_agents ** (1.0 / dims)))
     while side**dims < n_agents:
         side += 1
-    grid = np.stack(np.meshgrid(*[np.arange(side)] * dims, indexing="ij"), axis=-1).reshape(-1, dims)
+    grid = np.stack(np.meshgrid(*[np.arange(side)] * dims, indexing="ij"), axis=-1).reshape(
+        -1, dims
+    )
     cells = grid[rng.permutation(len(grid))[:n_agents]].astype(float)
     points = (cells + rng.uniform(-0.3, 0.3, cells.shape)) * spacing_m
 

@@ -1,0 +1,124 @@
+"""`swarm design SCENARIO [--json] [--method per_agent|kernel]`: validate, check rigidity, print the design.
+
+Exit 0 with the design; exit 2 with a message naming the problem (bad key, agent without
+independent directions, non-rigid shape, ill-posed scaling, inconsistent explicit parameters).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from swarm.design import COMPONENTS, Design, design_formation, produced_velocities
+from swarm.errors import SwarmError
+from swarm.graph import neighbours
+from swarm.plan import omega_to_wire
+from swarm.scenario import Scenario, load_scenario
+
+__all__ = ["design_json", "format_design", "main"]
+
+
+def _floats(a: np.ndarray) -> list[float]:
+    return [float(x) for x in np.asarray(a).ravel()]
+
+
+def design_json(scenario: Scenario, design: Design) -> dict[str, Any]:
+    """The JSON of docs/design.md: agents, edges (1-based ids, mu / mu_tilde by component), rigidity."""
+    p, e = scenario.positions_m, scenario.edges
+    velocity = {
+        name: produced_velocities(p, e, design.component(name).mu, design.component(name).mu_tilde)
+        for name in COMPONENTS
+    }
+    nbrs = neighbours(scenario.n_agents, e)
+    agents = [
+        {
+            "id": i + 1,
+            "position": _floats(p[i]),
+            "neighbours": [j + 1 for j in nbrs[i]],
+            "velocity": {name: _floats(velocity[name][i]) for name in COMPONENTS},
+        }
+        for i in range(scenario.n_agents)
+    ]
+    d_star = scenario.desired_distances_m
+    edges = [
+        {
+            "id": k + 1,
+            "tail": int(tail) + 1,
+            "head": int(head) + 1,
+            "distance": float(d_star[k]),
+            "mu": {name: float(design.component(name).mu[k]) for name in COMPONENTS},
+            "mu_tilde": {name: float(design.component(name).mu_tilde[k]) for name in COMPONENTS},
+        }
+        for k, (tail, head) in enumerate(e.tolist())
+    ]
+    return {
+        "scenario": scenario.name,
+        "dims": scenario.dims,
+        "method": design.method,
+        "motion": {
+            "velocity_m_s": _floats(design.velocity_m_s),
+            "angular_velocity_rad_s": omega_to_wire(design.angular_velocity_rad_s),
+            "scaling": {"kind": type(scenario.scaling).__name__.removeprefix("Scaling").lower()},
+            "compensate_rotation": scenario.compensate_rotation,
+            "sources": dict(design.sources),
+        },
+        "agents": agents,
+        "edges": edges,
+        "rigidity": scenario.rigidity.to_dict(),
+    }
+
+
+def format_design(doc: dict[str, Any]) -> str:
+    """Human-readable summary of design_json's output."""
+    rig = doc["rigidity"]
+    motion = doc["motion"]
+    lines = [
+        f"scenario {doc['scenario']}: {rig['agents']} agents, {rig['edges']} edges, {doc['dims']}D",
+        f"rigidity: rank {rig['rank']} of {rig['required_rank']} (infinitesimally rigid:"
+        f" {rig['infinitesimally_rigid']}, minimally rigid: {rig['minimally_rigid']}),"
+        f" bearing kernel {rig['bearing_kernel_dim']} (bearing rigid: {rig['bearing_rigid']}),"
+        f" smallest direction singular value {rig['min_direction_singular_value']:.3g} [{rig['method']}]",
+        f"motion: velocity {motion['velocity_m_s']} m/s, angular velocity"
+        f" {motion['angular_velocity_rad_s']} rad/s, scaling {motion['scaling']['kind']}"
+        f" (sources: {', '.join(f'{k} {v}' for k, v in motion['sources'].items())}; method {doc['method']})",
+        "",
+        f"{'edge':>5} {'tail':>5} {'head':>5} {'d* (m)':>10}"
+        f" {'mu_v':>10} {'mu_w':>10} {'mu_s':>10} {'~mu_v':>10} {'~mu_w':>10} {'~mu_s':>10}",
+    ]
+    for edge in doc["edges"]:
+        mu, mt = edge["mu"], edge["mu_tilde"]
+        lines.append(
+            f"{edge['id']:>5} {edge['tail']:>5} {edge['head']:>5} {edge['distance']:>10.4f}"
+            f" {mu['translation']:>10.4f} {mu['rotation']:>10.4f} {mu['scaling']:>10.4f}"
+            f" {mt['translation']:>10.4f} {mt['rotation']:>10.4f} {mt['scaling']:>10.4f}"
+        )
+    lines.append("(mu: tail side, ~mu: head side; scaling per unit ds/dt)")
+    return "\n".join(lines)
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(
+        prog="swarm design", description="Validate a scenario and print its design."
+    )
+    parser.add_argument("scenario", type=Path, help="scenario TOML file")
+    parser.add_argument("--json", action="store_true", help="print the design as JSON")
+    parser.add_argument("--method", choices=("per_agent", "kernel"), default="per_agent")
+    args = parser.parse_args(argv)
+    try:
+        scenario = load_scenario(args.scenario)
+        design = design_formation(scenario, method=args.method)
+    except SwarmError as exc:
+        print(f"swarm design: {exc}", file=sys.stderr)
+        return 2
+    doc = design_json(scenario, design)
+    print(json.dumps(doc, indent=2) if args.json else format_design(doc))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))

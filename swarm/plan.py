@@ -1,0 +1,105 @@
+"""From a scenario and its design to what the ground station sends (pure: no I/O, no clock).
+
+- make_design_record: the whole design, published on swarm/<fleet>/ground/design and recorded.
+- make_agent_configs: one AgentConfig per agent holding ONLY that agent's share: its incident
+  edges, with its own side of each parameter (mu_k where it is the tail, mu_tilde_k where it is
+  the head), the gain, the scaling signal and its own altitude.
+Edge ids are 1-based (position in the scenario's edge list); agent ids are 1-based.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from swarm.design import Design
+from swarm.messages import AgentConfig, ConfigEdge, DesignEdge, DesignRecord, MuComponents
+from swarm.scenario import Scenario, takeoff_altitudes_m
+
+__all__ = ["make_design_record", "make_agent_configs", "omega_to_wire"]
+
+
+def omega_to_wire(omega: float | np.ndarray) -> float | list[float]:
+    """Angular velocity as the wire carries it: a float in 2D, [wx, wy, wz] in 3D."""
+    arr = np.asarray(omega, dtype=float)
+    return float(arr) if arr.ndim == 0 else [float(x) for x in arr]
+
+
+def _mu(design: Design, k: int, tail_side: bool) -> MuComponents:
+    side = "mu" if tail_side else "mu_tilde"
+    return MuComponents(
+        translation=float(getattr(design.translation, side)[k]),
+        rotation=float(getattr(design.rotation, side)[k]),
+        scaling=float(getattr(design.scaling, side)[k]),
+    )
+
+
+def make_design_record(
+    scenario: Scenario, design: Design, fleet: str, *, stamp_ns: int = 0
+) -> DesignRecord:
+    """The DesignRecord of a scenario's design (stamp_ns: when it is published, wall clock)."""
+    d_star = scenario.desired_distances_m
+    edges = [
+        DesignEdge(
+            id=k + 1,
+            tail=int(tail) + 1,
+            head=int(head) + 1,
+            distance=float(d_star[k]),
+            mu=_mu(design, k, True),
+            mu_tilde=_mu(design, k, False),
+        )
+        for k, (tail, head) in enumerate(scenario.edges.tolist())
+    ]
+    rigidity = scenario.rigidity.to_dict()
+    rigidity["design_method"] = design.method
+    rigidity["sources"] = dict(design.sources)
+    return DesignRecord(
+        fleet=fleet,
+        scenario=scenario.name,
+        stamp_ns=int(stamp_ns),
+        dims=scenario.dims,
+        positions=scenario.positions_m.tolist(),
+        gain=scenario.gain,
+        velocity=[float(x) for x in design.velocity_m_s],
+        angular_velocity=omega_to_wire(design.angular_velocity_rad_s),
+        scaling=scenario.scaling,
+        scale_compensated_rotation=scenario.compensate_rotation,
+        edges=edges,
+        rigidity=rigidity,
+        scenario_toml=scenario.source_toml,
+    )
+
+
+def make_agent_configs(
+    scenario: Scenario, design: Design, fleet: str, config_id: int
+) -> dict[int, AgentConfig]:
+    """agent id (1-based) -> its AgentConfig, with only its incident edges, in edge-id order."""
+    d_star = scenario.desired_distances_m
+    altitude_m = takeoff_altitudes_m(scenario)
+    shares: dict[int, list[ConfigEdge]] = {i + 1: [] for i in range(scenario.n_agents)}
+    for k, (tail, head) in enumerate(scenario.edges.tolist()):
+        for agent, tail_side in ((tail, True), (head, False)):
+            shares[agent + 1].append(
+                ConfigEdge(
+                    edge=k + 1,
+                    tail=tail + 1,
+                    head=head + 1,
+                    d_star_m=float(d_star[k]),
+                    mu=_mu(design, k, tail_side),
+                )
+            )
+    return {
+        agent_id: AgentConfig(
+            fleet=fleet,
+            agent_id=agent_id,
+            config_id=int(config_id),
+            dims=scenario.dims,
+            edges=edges,
+            gain=scenario.gain,
+            scaling=scenario.scaling,
+            scale_compensated_rotation=scenario.compensate_rotation,
+            rate_hz=scenario.rate_hz,
+            neighbour_timeout_s=scenario.neighbour_timeout_s,
+            altitude_m=float(altitude_m[agent_id - 1]),
+        )
+        for agent_id, edges in shares.items()
+    }
