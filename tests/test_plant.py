@@ -325,12 +325,10 @@ def test_scenario_initial_table_sets_homes_and_headings(stack, tmp_path, fleet):
         "edges = [[1, 2], [2, 3], [3, 1], [4, 3], [4, 1]]\ngain = 5.0\n"
         "[initial]\nperturbation_m = 3.0\nseed = 4\nheadings_deg = [0, 90, 180, -90]\n"
     )
-    from sitl_plant.plant import _scenario_initial
-
-    expected_pos, expected_yaw = _scenario_initial(str(path), None)
-    scenario_mod.initial_conditions(scenario_mod.load_scenario(str(path)))  # the shared API works
+    scn = scenario_mod.load_scenario(str(path))
+    expected_pos = scenario_mod.ground_positions_ned_m(scn)  # the formation core's contract
     plant = start_plant(stack, tmp_path, fleet, n=4, extra=["--scenario", str(path)])
-    assert plant.ready["home_ned_m"] == pytest.approx(expected_pos.tolist(), abs=0.01)
+    assert np.allclose(plant.ready["home_ned_m"], expected_pos, atol=0.01)
     assert all(p[2] == 0.0 for p in plant.ready["home_ned_m"])  # they start landed
-    wrapped = [math.atan2(math.sin(a), math.cos(a)) for a in expected_yaw]
-    assert plant.ready["headings_rad"] == pytest.approx(wrapped, abs=1e-9)
+    for got, want_deg in zip(plant.ready["headings_rad"], (0, 90, 180, -90), strict=True):
+        assert abs(math.remainder(got - math.radians(want_deg), 2 * math.pi)) < 1e-9
