@@ -1,0 +1,133 @@
+"""`swarm-agent` / `python -m agent_proc`: one formation agent driving one MAVLink vehicle.
+
+    swarm-agent --fleet F --id I [--mavlink CONN] [--mavlink-out HOST:PORT] [--mavlink-key FILE]
+                [--agent-port-base 14540] [--plant-port-base 14580] [zenoh args] [--log-level]
+
+By default agent I binds udpin:0.0.0.0:<agent-port-base + I - 1> (where PX4 SITL vehicle I sends)
+and sends to 127.0.0.1:<plant-port-base + I - 1> (where it listens). With --mavlink CONN any
+pymavlink connection string is used as is; then --mavlink-out pins the replies to one address
+(without it, pymavlink answers whoever it heard from). SIGTERM/SIGINT stop the agent cleanly
+(exit 0) after leaving the vehicle as --on-exit says.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+
+from agent_proc.agent import AgentOptions, run_agent
+from swarm import transport
+from swarm.errors import SwarmError
+from swarm.mavlink_bridge import (
+    DEFAULT_AGENT_PORT_BASE,
+    DEFAULT_PLANT_PORT_BASE,
+    default_connection,
+    default_out,
+    load_key,
+    parse_out,
+)
+
+__all__ = ["main", "build_parser", "options_from_args"]
+
+# design.md: a CPU-busy Python thread (here the MAVLink reader next to the loop) adds ~5 ms of
+# latency to the others at the default 5 ms switch interval.
+SWITCH_INTERVAL_S = 0.0005
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="swarm-agent",
+        description=__doc__.splitlines()[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="exit codes: 0 stopped on request, 1 vehicle absent or failure, 2 usage",
+    )
+    parser.add_argument("--fleet", required=True)
+    parser.add_argument("--id", dest="agent_id", type=int, required=True, help="agent id = vehicle id (1..n)")
+    parser.add_argument("--mavlink", metavar="CONNECTION", help="pymavlink connection string")
+    parser.add_argument("--mavlink-out", metavar="HOST:PORT", help="send every MAVLink packet here")
+    parser.add_argument("--mavlink-key", metavar="FILE", help="MAVLink 2 signing key (32 bytes)")
+    parser.add_argument("--agent-port-base", type=int, default=DEFAULT_AGENT_PORT_BASE)
+    parser.add_argument("--plant-port-base", type=int, default=DEFAULT_PLANT_PORT_BASE)
+    parser.add_argument(
+        "--vehicle-sysid", type=int, default=None,
+        help="MAV_SYS_ID of the vehicle (default: the agent id; 0 = whichever answers)",
+    )
+    parser.add_argument(
+        "--on-exit", choices=("hold", "land", "none"), default="hold",
+        help="what the vehicle does when the agent stops while flying (default hold)",
+    )
+    parser.add_argument(
+        "--vehicle-timeout", type=float, default=60.0, metavar="S",
+        help="give up if the vehicle does not answer within S seconds (0 = keep trying)",
+    )
+    parser.add_argument(
+        "--fault-drop", type=float, default=0.0, metavar="RATIO",
+        help="experiments: drop this fraction of received neighbour states (seeded by the id)",
+    )
+    parser.add_argument(
+        "--fault-delay-ms", type=float, default=0.0, metavar="MS",
+        help="experiments: hold every received neighbour state back by MS milliseconds",
+    )
+    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    transport.add_zenoh_args(parser)
+    return parser
+
+
+def options_from_args(args: argparse.Namespace) -> AgentOptions:
+    if args.agent_id < 1:
+        raise SwarmError(f"--id {args.agent_id}: agent ids start at 1")
+    if args.mavlink:
+        connection = args.mavlink
+        out = parse_out(args.mavlink_out) if args.mavlink_out else None
+    else:
+        connection = default_connection(args.agent_id, args.agent_port_base)
+        out = parse_out(args.mavlink_out) if args.mavlink_out else default_out(
+            args.agent_id, args.plant_port_base
+        )
+    sysid = args.agent_id if args.vehicle_sysid is None else (args.vehicle_sysid or None)
+    faults = transport.FaultInjection(
+        drop_ratio=args.fault_drop, delay_s=args.fault_delay_ms / 1e3, seed=args.agent_id
+    )
+    return AgentOptions(
+        fleet=args.fleet,
+        agent_id=args.agent_id,
+        mavlink=connection,
+        mavlink_out=out,
+        mavlink_key=load_key(args.mavlink_key) if args.mavlink_key else None,
+        vehicle_sysid=sysid,
+        zenoh=transport.ZenohOptions.from_args(args),
+        on_exit=args.on_exit,
+        vehicle_timeout_s=args.vehicle_timeout,
+        faults=faults if faults.active else None,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    logging.basicConfig(
+        level=args.log_level,
+        format=f"%(asctime)s agent{args.agent_id} %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        logging.getLogger("agent").info("%s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        opts = options_from_args(args)
+        return run_agent(opts, stop=stop)
+    except SwarmError as exc:
+        logging.getLogger("agent").error("%s", exc)
+        return 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,608 @@
+"""One agent: its vehicle link, its Zenoh endpoints and the control loop.
+
+Threads: the main thread runs the loop (one tick per control period on the injected clock); the
+MAVLink reader keeps the latest vehicle state; Zenoh callbacks only queue (commands), store (a
+validated configuration) or count (liveliness). Nothing a tick needs can block on the network
+except the short vehicle commands (arm, mode), which happen outside the running control loop.
+
+Own state: published as soon as the vehicle reports it (from the MAVLink reader thread), so a
+neighbour's copy is at most one telemetry period old and already carries the velocity of this
+agent's latest command; a tick that finds no new state since the previous tick publishes the
+latest one again, so there is at least one state per tick.
+
+Per tick, in this order (the command goes out as early as possible):
+    latest own state -> [flying] compute + send the setpoint -> [running] publish ControlReport
+    -> apply a new configuration -> handle fleet commands -> status (on transitions and at 2 Hz)
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from agent_proc.lifecycle import OFFBOARD_PHASES, Phase, refusal
+from swarm import control, keys, transport
+from swarm.clock import NS_PER_S, Clock, WallClock
+from swarm.errors import SwarmError, VehicleError, WireError
+from swarm.mavlink_bridge import VehicleLink, VehicleState
+from swarm.messages import (
+    AgentConfig,
+    AgentState,
+    AgentStatus,
+    ConfigAck,
+    ControlReport,
+    FleetCommand,
+    LoopTiming,
+    decode,
+)
+
+__all__ = ["AgentOptions", "Agent", "run_agent", "OnExit"]
+
+_log = logging.getLogger("agent")
+
+OnExit = Literal["hold", "land", "none"]
+
+OFFBOARD_STREAM_S = 1.0  # PX4 wants setpoints streaming before the switch to OFFBOARD
+READY_ALTITUDE_TOL_M = 0.25
+READY_CLIMB_TOL_M_S = 0.4
+MODE_GRACE_S = 2.5  # heartbeats come at 1 Hz: the mode we asked for may show up that late
+LINK_LOST_S = 3.0
+STATUS_PERIOD_S = 0.5
+
+
+@dataclass(frozen=True)
+class AgentOptions:
+    """Everything an agent process needs (built from the command line by __main__)."""
+
+    fleet: str
+    agent_id: int
+    mavlink: str
+    mavlink_out: tuple[str, int] | None = None
+    mavlink_key: bytes | None = field(default=None, repr=False)
+    vehicle_sysid: int | None = None
+    zenoh: transport.ZenohOptions = field(default_factory=transport.ZenohOptions)
+    on_exit: OnExit = "hold"
+    vehicle_timeout_s: float = 60.0
+    default_rate_hz: float = 50.0
+    faults: transport.FaultInjection | None = None  # experiments: drop/delay neighbour states
+
+
+class Agent:
+    """The lifecycle and the loop. Construct with an open session and an open vehicle link."""
+
+    def __init__(
+        self,
+        opts: AgentOptions,
+        session: Any,
+        link: VehicleLink,
+        *,
+        clock: Clock | None = None,
+        stop: threading.Event | None = None,
+    ) -> None:
+        self.opts = opts
+        self.me = opts.agent_id
+        self.fleet = opts.fleet
+        self.session = session
+        self.link = link
+        self.clock = clock or WallClock()
+        self.stop = stop or threading.Event()
+        self.counter = transport.DropCounter()
+        self.phase: Phase = "waiting_config"
+        self.config: AgentConfig | None = None
+        self.t0_ns: int | None = None
+        self.pending_t0_ns: int | None = None
+        self.commanded_hold = False
+        self.last_error = ""
+        self._config_lock = threading.Lock()
+        self._pending_config: AgentConfig | None = None
+        self._caches: dict[int, transport.LatestCache] = {}
+        self._state_seq = 0
+        self._own_lock = threading.Lock()
+        self._own: AgentState | None = None
+        self._own_published = False  # since the last tick
+        self._report_seq = 0
+        self._phase_since_ns = 0
+        self._offboard_since_ns: int | None = None
+        self._last_status_ns = 0
+        self._reported_state = ""
+        self._last_out: control.ControlOutput | None = None
+        self._rate_ticks = (0, 0)
+        self._deadline_misses = 0
+        self._ticks = 0
+        self._last_data_age_s = 0.0
+        self._stale: list[int] = []
+        self._prev_control_ns: int | None = None
+
+        f, me = self.fleet, self.me
+        self.state_pub = transport.StatePublisher(session, keys.agent_state(f, me))
+        self.control_pub = transport.StatePublisher(session, keys.agent_control(f, me))
+        self.status_pub = transport.ReliablePublisher(session, keys.agent_status(f, me))
+        self.config_pub = transport.ReliablePublisher(session, keys.agent_config_active(f, me))
+        self.commands = transport.CommandListener(session, f, me, self.counter)
+        self.liveliness = transport.LivelinessWatcher(session, f, "agent")
+        self.token = transport.declare_alive(session, f, "agent", me)
+        self.queryable = transport.serve_config(session, f, me, self._on_config)
+        link.on_state = self._on_vehicle_state
+
+    # --- configuration (called in a Zenoh callback: validate, store, answer; never block) -----
+
+    def _on_config(self, payload: bytes) -> ConfigAck:
+        try:
+            cfg = decode(payload, AgentConfig)
+        except WireError as exc:
+            self.counter.count("AgentConfig", str(exc))
+            return ConfigAck(agent_id=self.me, config_id=None, ok=False, reason=str(exc))
+        reason = control.check_config(cfg, fleet=self.fleet, agent_id=self.me)
+        if reason:
+            _log.warning("refused configuration %s: %s", cfg.config_id, reason)
+            return ConfigAck(agent_id=self.me, config_id=cfg.config_id, ok=False, reason=reason)
+        with self._config_lock:
+            self._pending_config = cfg
+        return ConfigAck(agent_id=self.me, config_id=cfg.config_id, ok=True)
+
+    def _apply_pending_config(self) -> None:
+        with self._config_lock:
+            cfg, self._pending_config = self._pending_config, None
+        if cfg is None:
+            return
+        self.config = cfg
+        wanted = set(control.neighbours_of(cfg))
+        for nid in list(self._caches):
+            if nid not in wanted:
+                self._caches.pop(nid).close()
+        for nid in wanted - set(self._caches):
+            self._caches[nid] = transport.LatestCache(
+                self.session, keys.agent_state(self.fleet, nid), AgentState, self.counter,
+                faults=self.opts.faults,
+            )
+        self.config_pub.put(cfg)
+        _log.info(
+            "configuration %s accepted: %dD, edges %s, rate %g Hz",
+            cfg.config_id, cfg.dims, [e.edge for e in cfg.edges], cfg.rate_hz,
+        )
+        if self.phase == "waiting_config":
+            self._set_phase("configured")
+
+    # --- state ---------------------------------------------------------------------------------
+
+    def _set_phase(self, phase: Phase, error: str = "") -> None:
+        if error:
+            self.last_error = error
+            _log.error("%s", error)
+        if phase != self.phase:
+            _log.info("%s -> %s", self.phase, phase)
+            self.phase = phase
+            self._phase_since_ns = self.clock.now_ns()
+            self._publish_status()  # every transition, at once
+
+    def reported_state(self) -> str:
+        if self.phase == "running":
+            out = self._last_out
+            if self.commanded_hold or (out is not None and out.holding):
+                return "holding"
+        return self.phase
+
+    def _publish_own(self, vs: VehicleState) -> AgentState:
+        """Stamp, number and publish the vehicle's state (reader thread or tick)."""
+        local = list(vs.position_local_ned_m)
+        if not all(math.isfinite(x) for x in local):
+            local = []
+        with self._own_lock:
+            self._state_seq += 1
+            own = AgentState(
+                agent_id=self.me,
+                seq=self._state_seq,
+                stamp_ns=vs.stamp_ns,
+                lat_deg=vs.lat_deg,
+                lon_deg=vs.lon_deg,
+                alt_m=vs.alt_m,
+                velocity_ned_m_s=list(vs.velocity_ned_m_s),
+                yaw_rad=vs.yaw_rad,
+                position_local_ned_m=local,
+            )
+            self.state_pub.put(own)
+            self._own = own
+            self._own_published = True
+        return own
+
+    def _on_vehicle_state(self, vs: VehicleState) -> None:
+        if not self.stop.is_set():
+            self._publish_own(vs)
+
+    def _tick_own_state(self) -> AgentState | None:
+        with self._own_lock:
+            own, fresh = self._own, self._own_published
+            self._own_published = False
+        if not fresh:
+            vs = self.link.state()
+            if vs is not None:
+                own = self._publish_own(vs)
+                with self._own_lock:
+                    self._own_published = False
+        return own
+
+    def _neighbour_states(self) -> dict[int, AgentState]:
+        states: dict[int, AgentState] = {}
+        for nid, cache in self._caches.items():
+            latest = cache.poll().get(nid)
+            if latest is not None:
+                states[nid] = latest[0]
+        return states
+
+    # --- the loop ------------------------------------------------------------------------------
+
+    def period_ns(self) -> int:
+        rate = self.config.rate_hz if self.config is not None else self.opts.default_rate_hz
+        return max(int(round(NS_PER_S / rate)), 1)
+
+    def run(self) -> int:
+        """Tick until stop is set; returns the exit code (0 on a requested stop)."""
+        self._publish_status(force=True)
+        next_ns = self.clock.now_ns()
+        while not self.stop.is_set():
+            self.clock.sleep_until_ns(next_ns)
+            period = self.period_ns()
+            started = self.clock.now_ns()
+            missed = started - next_ns > period // 2
+            self.tick(missed)
+            next_ns += period
+            epoch = self.pending_t0_ns if self.pending_t0_ns is not None else self.t0_ns
+            if epoch is not None:
+                # Tick on the mission's grid t0 + k * period: every agent starts at t0 exactly
+                # (not up to a period late, depending on when its process started) and samples
+                # at the same instants as the others.
+                k = -((epoch - next_ns) // period)  # ceil((next - epoch) / period)
+                next_ns = epoch + k * period
+            now = self.clock.now_ns()
+            if now > next_ns:  # overran: skip the deadlines already past rather than burst
+                skipped = (now - next_ns) // period + 1
+                self._deadline_misses += int(skipped)
+                next_ns += skipped * period
+        return 0
+
+    def tick(self, deadline_missed: bool = False) -> None:
+        self._ticks += 1
+        if deadline_missed:
+            self._deadline_misses += 1
+        own = self._tick_own_state()
+        try:
+            self._fly(own, deadline_missed)
+        except VehicleError as exc:
+            self._vehicle_failed(str(exc))
+        self._apply_pending_config()
+        for cmd in self.commands.drain():
+            self._on_command(cmd)
+        if self.phase == "landing" and not self.link.armed:
+            self._set_phase("landed")
+        self._publish_status()
+
+    def _fly(self, own: AgentState | None, deadline_missed: bool) -> None:
+        phase = self.phase
+        if phase not in OFFBOARD_PHASES:
+            return
+        cfg = self.config
+        assert cfg is not None
+        now = self.clock.now_ns()
+        if phase != "arming":
+            self._check_offboard(now)
+        if own is None:
+            self.link.send_velocity_body((0.0, 0.0, 0.0))
+            return
+        if phase == "arming":
+            self.link.send_velocity_body((0.0, 0.0, 0.0))
+            if now - self._phase_since_ns >= OFFBOARD_STREAM_S * NS_PER_S:
+                self.link.set_mode_offboard(retries=2)
+                self._offboard_since_ns = self.clock.now_ns()
+                self._set_phase("taking_off")
+            return
+        if phase in ("taking_off", "ready"):
+            self.link.send_velocity_body(control.takeoff_command(cfg, own, now))
+            if phase == "taking_off" and self._at_altitude(cfg, own):
+                self._set_phase("ready")
+            if self.phase == "ready" and self.pending_t0_ns is not None and now >= self.pending_t0_ns:
+                self.t0_ns, self.pending_t0_ns = self.pending_t0_ns, None
+                self._last_out = None
+                self._set_phase("running")
+            return
+        self._control_tick(cfg, own, deadline_missed)
+
+    def _control_tick(self, cfg: AgentConfig, own: AgentState, deadline_missed: bool) -> None:
+        assert self.t0_ns is not None
+        neighbours = self._neighbour_states()
+        alive = self.liveliness.alive()
+        not_alive = [n for n in control.neighbours_of(cfg) if str(n) not in alive]
+        control_ns = self.clock.now_ns()
+        out = control.compute_command(
+            cfg,
+            own,
+            neighbours,
+            control_ns,
+            self.t0_ns,
+            not_alive=not_alive,
+            hold_reason=control.COMMANDED_HOLD if self.commanded_hold else "",
+        )
+        self.link.send_velocity_body(out.command_body_m_s)
+        sent_ns = self.clock.now_ns()
+        period_s = (
+            (control_ns - self._prev_control_ns) / 1e9 if self._prev_control_ns is not None else 0.0
+        )
+        self._prev_control_ns = control_ns
+        nominal_s = 1.0 / cfg.rate_hz
+        if out.holding and not (self._last_out is not None and self._last_out.holding):
+            _log.warning("holding: %s", out.hold_reason)
+        elif not out.holding and self._last_out is not None and self._last_out.holding:
+            _log.info("resumed")
+        self._last_out = out
+        self._last_data_age_s = out.data_age_s
+        self._stale = list(out.stale_neighbours)
+        self._report_seq += 1
+        report = ControlReport(
+            agent_id=self.me,
+            seq=self._report_seq,
+            stamp_ns=control_ns,
+            t_s=out.t_s,
+            config_id=cfg.config_id,
+            own_state=out.own_input,
+            neighbours=out.neighbour_inputs,
+            edges=out.edges,
+            command_body_m_s=[float(x) for x in out.command_body_m_s],
+            holding=out.holding,
+            hold_reason=out.hold_reason,
+            stale_neighbours=out.stale_neighbours,
+            timing=LoopTiming(
+                period_s=period_s,
+                jitter_s=period_s - nominal_s if period_s else 0.0,
+                compute_s=(sent_ns - control_ns) / 1e9,
+                data_age_s=out.data_age_s,
+                deadline_missed=deadline_missed,
+            ),
+            command_clipped=out.clipped,
+        )
+        self.control_pub.put(report)
+
+    def _at_altitude(self, cfg: AgentConfig, own: AgentState) -> bool:
+        if len(own.position_local_ned_m) != 3:
+            return True  # no local altitude to check: rely on the vehicle
+        error_m = own.position_local_ned_m[2] + cfg.altitude_m
+        return abs(error_m) < READY_ALTITUDE_TOL_M and abs(own.velocity_ned_m_s[2]) < READY_CLIMB_TOL_M_S
+
+    def _check_offboard(self, now_ns: int) -> None:
+        since = self._offboard_since_ns
+        if since is None or now_ns - since < MODE_GRACE_S * NS_PER_S:
+            return
+        if self.link.heartbeat_age_s() > LINK_LOST_S:
+            raise VehicleError(f"vehicle {self.me}: no heartbeat for {self.link.heartbeat_age_s():.1f} s")
+        if not self.link.in_offboard:
+            raise VehicleError(f"vehicle {self.me} left OFFBOARD (now {self.link.mode_name})")
+
+    def _vehicle_failed(self, reason: str) -> None:
+        self._offboard_since_ns = None
+        self.commanded_hold = False
+        self._set_phase("error", reason)
+
+    # --- fleet commands ------------------------------------------------------------------------
+
+    def _on_command(self, cmd: FleetCommand) -> None:
+        why = refusal(
+            cmd.kind,
+            self.phase,
+            has_config=self.config is not None,
+            t0_ns=cmd.t0_ns,
+            running_t0_ns=self.t0_ns if self.phase == "running" else None,
+        )
+        if why:
+            _log.warning("refused %s: %s", cmd.kind, why)
+            self.commands.ack(cmd, False, why)
+            return
+        try:
+            note = getattr(self, f"_cmd_{cmd.kind}")(cmd)
+        except VehicleError as exc:
+            self.last_error = str(exc)
+            _log.error("%s failed: %s", cmd.kind, exc)
+            self.commands.ack(cmd, False, str(exc))
+            return
+        _log.info("%s accepted%s", cmd.kind, f" ({note})" if note else "")
+        self.commands.ack(cmd, True, note or "")
+
+    def _begin_takeoff(self) -> str:
+        if self.phase in ("arming", "taking_off", "ready"):
+            return f"already {self.phase}"
+        self.link.arm(retries=2)
+        self.last_error = ""
+        self._offboard_since_ns = None
+        self._set_phase("arming")
+        return ""
+
+    def _cmd_takeoff(self, cmd: FleetCommand) -> str:
+        return self._begin_takeoff()
+
+    def _cmd_start(self, cmd: FleetCommand) -> str:
+        assert cmd.t0_ns is not None
+        if self.phase == "running":
+            return "already running"
+        note = self._begin_takeoff() if self.phase not in ("arming", "taking_off", "ready") else ""
+        self.pending_t0_ns = cmd.t0_ns
+        late_s = (self.clock.now_ns() - cmd.t0_ns) / 1e9
+        if self.phase != "ready":
+            note = "taking off first"
+        elif late_s > 0:
+            note = f"joining at t = {late_s:.2f} s"
+        return note
+
+    def _cmd_hold(self, cmd: FleetCommand) -> str:
+        self.commanded_hold = True
+        return ""
+
+    def _cmd_resume(self, cmd: FleetCommand) -> str:
+        was = self.commanded_hold
+        self.commanded_hold = False
+        out = self._last_out
+        if out is not None and out.stale_neighbours:
+            return f"still holding: stale neighbours {out.stale_neighbours}"
+        return "" if was else "was not holding"
+
+    def _cmd_stop(self, cmd: FleetCommand) -> str:
+        if self.phase == "stopped":
+            return "already stopped"
+        self._leave_mission()
+        self.link.hold(retries=2)
+        self._set_phase("stopped")
+        return ""
+
+    def _cmd_land(self, cmd: FleetCommand) -> str:
+        if self.phase in ("landing", "landed"):
+            return f"already {self.phase}"
+        self._leave_mission()
+        self.link.land(retries=2)
+        self._set_phase("landing")
+        return ""
+
+    def _leave_mission(self) -> None:
+        self.commanded_hold = False
+        self.pending_t0_ns = None
+        self.t0_ns = None
+        self._offboard_since_ns = None
+        self._last_out = None
+        self._prev_control_ns = None
+
+    # --- status --------------------------------------------------------------------------------
+
+    def _publish_status(self, force: bool = False) -> None:
+        now = self.clock.now_ns()
+        state = self.reported_state()
+        if not force and state == self._reported_state and now - self._last_status_ns < STATUS_PERIOD_S * NS_PER_S:
+            return
+        self._last_status_ns = now
+        self._reported_state = state
+        dropped = self.counter.counts
+        if self.link.stats.bad_data:
+            dropped["mavlink_bad_data"] = self.link.stats.bad_data
+        in_mission = self.phase == "running"
+        self.status_pub.put(
+            AgentStatus(
+                agent_id=self.me,
+                stamp_ns=now,
+                state=state,  # type: ignore[arg-type]
+                last_error=self.last_error or (self._last_out.hold_reason if state == "holding" and self._last_out else ""),
+                config_id=self.config.config_id if self.config is not None else None,
+                mission_t0_ns=self.t0_ns if in_mission else self.pending_t0_ns,
+                stale_neighbours=self._stale if in_mission else [],
+                loop_rate_hz=self._loop_rate_hz(now),
+                data_age_s=self._last_data_age_s if in_mission else 0.0,
+                dropped=dropped,
+                deadline_misses=self._deadline_misses,
+            )
+        )
+
+    def _loop_rate_hz(self, now_ns: int) -> float:
+        # Ticks per second over the window since the previous status.
+        ticks_then, ns_then = self._rate_ticks
+        self._rate_ticks = (self._ticks, now_ns)
+        elapsed = (now_ns - ns_then) / 1e9
+        return (self._ticks - ticks_then) / elapsed if ns_then and elapsed > 0 else 0.0
+
+    # --- shutdown ------------------------------------------------------------------------------
+
+    def shutdown(self) -> None:
+        """Leave the vehicle as --on-exit says, publish a last status, release Zenoh resources."""
+        self.link.on_state = None
+        action = self.opts.on_exit
+        try:
+            if self.phase in OFFBOARD_PHASES and self.link.armed:
+                if action == "hold":
+                    self.link.hold(retries=1)
+                elif action == "land":
+                    self.link.land(retries=1)
+        except VehicleError as exc:
+            _log.error("on exit (%s): %s", action, exc)
+        self.phase = "stopped" if self.phase != "landed" else "landed"
+        self.t0_ns = None
+        try:
+            self._publish_status(force=True)
+        except SwarmError:
+            pass
+        for cache in self._caches.values():
+            cache.close()
+        self._caches.clear()
+        for resource in (self.queryable, self.token):
+            try:
+                resource.undeclare()
+            except Exception as exc:  # zenoh raises its own error type when already closed
+                _log.debug("undeclare: %s", exc)
+        for closable in (
+            self.commands, self.liveliness, self.state_pub, self.control_pub, self.status_pub, self.config_pub
+        ):
+            try:
+                closable.close()
+            except Exception as exc:
+                _log.debug("close: %s", exc)
+
+
+def _connect_vehicle(link: VehicleLink, opts: AgentOptions, stop: threading.Event) -> bool:
+    """Wait for the vehicle's heartbeat and first state, logging a clear reason meanwhile."""
+    deadline = time.monotonic() + opts.vehicle_timeout_s
+    last_error = ""
+    while not stop.is_set():
+        try:
+            link.wait_heartbeat(timeout_s=2.0)
+            link.wait_state(timeout_s=3.0)
+            return True
+        except VehicleError as exc:
+            if str(exc) != last_error:
+                _log.warning("%s (retrying)", exc)
+                last_error = str(exc)
+        if opts.vehicle_timeout_s > 0 and time.monotonic() > deadline:
+            raise VehicleError(f"{last_error} (gave up after {opts.vehicle_timeout_s:g} s)")
+    return False
+
+
+def run_agent(opts: AgentOptions, *, stop: threading.Event | None = None, clock: Clock | None = None) -> int:
+    """The agent process body: session, vehicle, lifecycle, loop; returns the exit code."""
+    stop = stop or threading.Event()
+    clock = clock or WallClock()
+    keys.validate_fleet(opts.fleet)
+    with transport.open_session(opts.zenoh, lease_ms=transport.AGENT_LEASE_MS) as session:
+        status_pub = transport.ReliablePublisher(session, keys.agent_status(opts.fleet, opts.agent_id))
+
+        def early_status(state: str, error: str = "") -> None:
+            status_pub.put(
+                AgentStatus(agent_id=opts.agent_id, stamp_ns=clock.now_ns(), state=state, last_error=error)  # type: ignore[arg-type]
+            )
+
+        early_status("starting")
+        link = VehicleLink(
+            opts.mavlink,
+            out=opts.mavlink_out,
+            system_id=opts.vehicle_sysid,
+            key=opts.mavlink_key,
+            clock=clock,
+        )
+        with link:
+            early_status("connecting")
+            try:
+                if not _connect_vehicle(link, opts, stop):
+                    early_status("stopped")
+                    status_pub.close()
+                    return 0
+            except VehicleError as exc:
+                _log.error("%s", exc)
+                early_status("error", str(exc))
+                status_pub.close()
+                return 1
+            vs = link.state()
+            _log.info(
+                "vehicle %s connected on %s: %s, %s, position from %s",
+                link.system_id, opts.mavlink, "armed" if link.armed else "disarmed", link.mode_name,
+                vs.geodetic_source if vs else "?",
+            )
+            status_pub.close()
+            agent = Agent(opts, session, link, clock=clock, stop=stop)
+            try:
+                return agent.run()
+            finally:
+                agent.shutdown()
+
