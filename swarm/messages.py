@@ -9,7 +9,7 @@ truth frame keeps the exact key names of the contract in docs/design.md.
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any, Literal, TypeVar
+from typing import Annotated, Any, Literal, TypeVar, get_args
 
 import msgspec
 
@@ -177,21 +177,6 @@ class ControlReport(_Msg, kw_only=True):
     command_clipped: bool = False  # the law's output exceeded config.max_speed_m_s and was scaled down
 
 
-LIFECYCLE_STATES = (
-    "starting",
-    "connecting",
-    "waiting_config",
-    "configured",
-    "arming",
-    "taking_off",
-    "ready",
-    "running",
-    "holding",
-    "stopped",
-    "landing",
-    "landed",
-    "error",
-)
 
 LifecycleState = Literal[
     "starting",
@@ -208,6 +193,7 @@ LifecycleState = Literal[
     "landed",
     "error",
 ]
+LIFECYCLE_STATES: tuple[str, ...] = get_args(LifecycleState)
 
 
 class AgentStatus(_Msg, kw_only=True):
