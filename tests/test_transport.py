@@ -151,6 +151,13 @@ def test_malformed_payloads_are_counted_and_dropped(session, fleet):
     )
     garbage = [b"", b"\xff\xfe", b"{", b'{"agent_id": "x"}', b"[]", b"null", b"1e999"]
     with transport.open_session() as other:
+        # A fresh session's first puts go nowhere until it has discovered our subscribers.
+        probe = msgspec.structs.replace(good, agent_id=4, stamp_ns=0)
+        wait_for(
+            lambda: other.put(keys.agent_state(fleet, 4), encode(probe)) or cache.poll().get(4),
+            20, "the sending session connected", poll_s=0.1,
+        )
+        cache.forget(4)
         for payload in garbage:
             other.put(keys.agent_state(fleet, 2), payload)
             other.put(keys.fleet_cmd(fleet), payload)
@@ -166,7 +173,7 @@ def test_malformed_payloads_are_counted_and_dropped(session, fleet):
     wait_for(lambda: counter.counts.get("FleetCommand", 0) >= 2 * n, 5, "commands counted")
     wait_for(lambda: watcher_counter.total >= n, 5, "acks counted")
     assert counter.counts["AgentState"] == n + 2
-    assert set(cache.poll()) == {2}
+    assert set(cache.poll()) - {4} == {2}  # 4: a late copy of the connection probe
     assert inbox.drain() == [] and listener.drain() == [] and acks.drain() == []
 
 
