@@ -5,7 +5,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: venv demo test test-fast bench lint clean
+.PHONY: venv demo test test-fast acceptance bench lint clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,7 +20,12 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m ruff check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -m "not load_sensitive"
+
+# The steady-state accuracy of whole distributed runs (< 0.05 m) depends on a machine that does
+# not stall every process for hundreds of ms; run it on a quiet machine.
+acceptance: $(STAMP)
+	$(BIN)/python -m pytest -q -m load_sensitive
 
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow"

@@ -219,6 +219,7 @@ def check_steady_state(m: FormationMetrics, label: str) -> None:
     assert m.raw_steady_state_max_abs_error_m < 0.05, text
 
 
+@pytest.mark.load_sensitive
 def test_paper_square_converges_to_the_papers_motion(paper):
     m = paper.metrics
     check_steady_state(m, "paper square")
@@ -303,6 +304,7 @@ def test_lifecycle_transitions_and_commands(paper):
 # --- headings, and a neighbour killed and restarted -------------------------------------------
 
 
+@pytest.mark.load_sensitive
 def test_initial_headings_do_not_change_the_formation_motion(paper, turned):
     a, b = paper.metrics, turned.metrics
     check_steady_state(b, "other headings")

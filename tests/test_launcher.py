@@ -14,6 +14,7 @@ from conftest import PY, REPO, free_port_base, new_fleet, wait_for
 pytestmark = pytest.mark.slow
 
 
+@pytest.mark.load_sensitive
 def test_run_converges_and_writes_the_run_directory(paper_run):
     assert paper_run.returncode == 0, paper_run.stderr + paper_run.stdout
     out = paper_run.out
