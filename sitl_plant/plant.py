@@ -69,6 +69,20 @@ _SPEC_PARAM_READ = wire.spec("PARAM_REQUEST_READ")
 _SPEC_PARAM_LIST = wire.spec("PARAM_REQUEST_LIST")
 _SPEC_PARAM_SET = wire.spec("PARAM_SET")
 _SPEC_SET_MODE = wire.spec("SET_MODE")
+# Kernel receive timestamps (Linux SO_TIMESTAMPNS; Python 3.11 does not name the constant).
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_ANC_SIZE = socket.CMSG_SPACE(16)
+_TIMESPEC = struct.Struct("@qq")
+
+
+def _arrival_ns(ancdata: list[tuple[int, int, bytes]], default: int) -> int:
+    for level, kind, cdata in ancdata:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(cdata) >= 16:
+            sec, nsec = _TIMESPEC.unpack_from(cdata)
+            return sec * NS_PER_S + nsec
+    return default
+
+
 _IGNORED_IDS = frozenset((0, 2, 4, 111, 66, 69, 126))  # heartbeat, time, ping, timesync, streams, manual
 
 
@@ -227,6 +241,11 @@ class Plant:
         self._started_ns = 0
         self._ticks = 0
         self._steps = 0
+        self._step_ns = int(round(NS_PER_S / cfg.rate_hz))
+        self._next_step = 0
+        self._max_catchup = max(1, int(cfg.rate_hz // 4))
+        # Kernel arrival stamps are on the wall clock: only usable when the plant runs on it.
+        self._stamped = isinstance(self.clock, WallClock)
         self._json = msgspec.json.Encoder()
         ground, headings = initial_conditions(cfg)
         params = FleetParams(
@@ -259,6 +278,11 @@ class Plant:
                         f"vehicle {i + 1}: cannot bind UDP {self.cfg.bind}:{port}: {exc.strerror}"
                     ) from None
                 s.setblocking(False)
+                if self._stamped:
+                    try:
+                        s.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                    except OSError:
+                        self._stamped = False
                 self._socks.append(s)
                 sel.register(s, selectors.EVENT_READ, i)
             self._sel = sel
@@ -328,40 +352,29 @@ class Plant:
         if self._sel is None:
             raise VehicleError("Plant.run() before open()")
         clock = self.clock
-        step_ns = int(round(NS_PER_S / self.cfg.rate_hz))
-        dt_s = step_ns / NS_PER_S
+        step_ns = self._step_ns
         tel_ns = int(round(NS_PER_S / self.cfg.telemetry_hz))
         status_ns = int(self.cfg.status_interval_s * NS_PER_S) if self.cfg.status_interval_s > 0 else 0
         now = clock.now_ns()
         self._started_ns = now
         end_ns = now + int(duration_s * NS_PER_S) if duration_s is not None else None
-        next_step = now + step_ns
+        self._next_step = now + step_ns
         next_tel = now
         next_slow = now
         next_status = now + status_ns if status_ns else None
-        max_catchup = max(1, int(self.cfg.rate_hz // 4))
         select = self._sel.select
         fleet = self.fleet
         while not self._stop:
             now = clock.now_ns()
             if end_ns is not None and now >= end_ns:
                 break
-            if now >= next_step:
-                k = (now - next_step) // step_ns + 1
-                if k > max_catchup:
-                    # Far behind (CPU starved): integrate the lost time in one exact step.
-                    self.counters.bump("late_steps", int(k - max_catchup))
-                    fleet.step(dt_s * (k - max_catchup + 1))
-                    k_run = max_catchup - 1
-                else:
-                    k_run = k
-                for _ in range(int(k_run)):
-                    fleet.step(dt_s)
-                self._steps += int(k)
-                next_step += k * step_ns
-                for i in fleet.supervise(now):
-                    # Like a command's mode change, tell the clients at once.
-                    self._send_heartbeat_now(i, now, self._agent_addr[i])
+            if now >= self._next_step + step_ns and self._stamped:
+                # Woken more than a period late: the machine did not run the plant. The
+                # datagrams that queued meanwhile are applied at their kernel arrival times,
+                # as the vehicles would have, instead of all at once after the gap.
+                self._catch_up(now)
+            if now >= self._next_step:
+                self._advance_to(now)
             if now >= next_tel:
                 self._send_telemetry(now)
                 self._publish_truth(now)
@@ -387,42 +400,99 @@ class Plant:
                 self.log_status()
                 if next_status is not None:
                     next_status = now + status_ns
-            wake = min(next_step, next_tel, next_slow)
+            wake = min(self._next_step, next_tel, next_slow)
             timeout_s = max(0.0, (wake - clock.now_ns()) / NS_PER_S)
             for key, _mask in select(timeout_s):
                 self._receive(key.data)
 
+    def _advance_to(self, t_ns: int) -> None:
+        """Integrate on the step grid up to t_ns (the grid point at or before it)."""
+        step_ns = self._step_ns
+        k = (t_ns - self._next_step) // step_ns + 1
+        if k <= 0:
+            return
+        fleet = self.fleet
+        dt_s = step_ns / NS_PER_S
+        max_catchup = self._max_catchup
+        if k > max_catchup:
+            # Far behind: integrate the lost time in one exact step (velocities are held).
+            self.counters.bump("late_steps", int(k - max_catchup))
+            fleet.step(dt_s * (k - max_catchup + 1))
+            k_run = max_catchup - 1
+        else:
+            k_run = k
+        for _ in range(int(k_run)):
+            fleet.step(dt_s)
+        self._steps += int(k)
+        self._next_step += k * step_ns
+        at = self._next_step - step_ns  # the time the fleet now stands at
+        for i in fleet.supervise(at):
+            # Like a command's mode change, tell the clients at once.
+            self._send_heartbeat_now(i, at, self._agent_addr[i])
+
+    def _catch_up(self, now: int) -> None:
+        """Drain every socket and apply the datagrams in arrival order, integrating between."""
+        queued: list[tuple[int, int, bytes, tuple[str, int]]] = []
+        for i in range(self.n):
+            queued += [(ts, i, data, addr) for ts, data, addr in self._read(i)]
+        if not queued:
+            return
+        self.counters.bump("catch_ups")
+        queued.sort(key=lambda q: q[0])
+        for ts, i, data, addr in queued:
+            ts = min(ts, now)
+            self._advance_to(ts)
+            self._handle(i, data, addr, ts)
+
     # --- receiving -----------------------------------------------------------------------
-    def _receive(self, i: int) -> None:
+    def _read(self, i: int) -> list[tuple[int, bytes, tuple[str, int]]]:
+        """Up to rx_budget datagrams of vehicle i: (arrival ns, data, sender)."""
         sock = self._socks[i]
-        budget = self.cfg.rx_budget
-        now = self.clock.now_ns()
-        errors = self.rx_errors
-        signing = self._signing[i]
+        out: list[tuple[int, bytes, tuple[str, int]]] = []
         bump = self.counters.bump
-        while budget > 0:
+        stamped = self._stamped
+        now = self.clock.now_ns()
+        for _ in range(self.cfg.rx_budget):
             try:
-                data, addr = sock.recvfrom(65535)
+                if stamped:
+                    data, anc, _flags, addr = sock.recvmsg(65535, _ANC_SIZE)
+                    ts = _arrival_ns(anc, now)
+                else:
+                    data, addr = sock.recvfrom(65535)
+                    ts = now
             except (BlockingIOError, InterruptedError):
-                return
+                return out
             except OSError as exc:  # e.g. an ICMP error reported on the socket
                 bump("rx_os_errors")
                 _log.debug("vehicle %d: recvfrom: %r", i + 1, exc)
-                return
-            budget -= 1
-            bump("datagrams_rx")
-            before = sum(errors.values())
-            frames = wire.parse_datagram(data, signing, now, errors)
-            if sum(errors.values()) != before:
-                bump("bad_datagrams")
-            for fr in frames:
-                try:
-                    self._dispatch(i, fr, addr, now)
-                except Exception as exc:  # a message we mis-handle must not stop the plant
-                    bump("handler_errors")
-                    _log.warning("vehicle %d: message %d from %s: %r", i + 1, fr.msgid, addr, exc)
+                return out
+            out.append((ts, data, addr))
         bump("rx_budget_exhausted")
+        return out
 
+    def _receive(self, i: int) -> None:
+        step_ns = self._step_ns
+        for ts, data, addr in self._read(i):
+            if ts >= self._next_step + step_ns:
+                self._advance_to(ts)  # arrived while this loop was late: integrate up to it
+            self._handle(i, data, addr, ts)
+
+    def _handle(self, i: int, data: bytes, addr: tuple[str, int], now: int) -> None:
+        errors = self.rx_errors
+        bump = self.counters.bump
+        bump("datagrams_rx")
+        before = sum(errors.values())
+        frames = wire.parse_datagram(data, self._signing[i], now, errors)
+        if sum(errors.values()) != before:
+            bump("bad_datagrams")
+        for fr in frames:
+            try:
+                self._dispatch(i, fr, addr, now)
+            except Exception as exc:  # a message we mis-handle must not stop the plant
+                bump("handler_errors")
+                _log.warning("vehicle %d: message %d from %s: %r", i + 1, fr.msgid, addr, exc)
+
+    # --- receiving -----------------------------------------------------------------------
     def _dispatch(self, i: int, fr: wire.Frame, addr: tuple[str, int], now: int) -> None:
         msgid = fr.msgid
         fleet = self.fleet

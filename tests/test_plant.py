@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import os
+import signal
 import socket
 import time
 from contextlib import ExitStack
@@ -332,3 +333,36 @@ def test_scenario_initial_table_sets_homes_and_headings(stack, tmp_path, fleet):
     assert all(p[2] == 0.0 for p in plant.ready["home_ned_m"])  # they start landed
     for got, want_deg in zip(plant.ready["headings_rad"], (0, 90, 180, -90), strict=True):
         assert abs(math.remainder(got - math.radians(want_deg), 2 * math.pi)) < 1e-9
+
+
+def test_a_stalled_plant_applies_queued_setpoints_at_their_arrival(stack, tmp_path, fleet):
+    """The plant stands for physics, which does not stop when the machine stops running the
+    plant process: SIGSTOP it for 1 s (longer than the 0.5 s setpoint-loss timeout) while the
+    client keeps streaming and changes its setpoint in the middle. After SIGCONT the setpoints
+    that queued in the socket are applied at their kernel arrival times: no false failsafe, and
+    the vehicle moved as far as the setpoints said, from the moment they arrived."""
+    plant = start_plant(stack, tmp_path, fleet, n=1)
+    c = client(stack, plant, 1)
+    arm_and_offboard(c)
+    c.stream(0.3, vx=0.0, vy=0.0, vz=0.0)
+    p0 = c.wait("LOCAL_POSITION_NED")
+    assert plant.proc is not None
+    os.kill(plant.proc.pid, signal.SIGSTOP)
+    try:
+        c.stream(0.4, vx=0.0, vy=0.0, vz=0.0)
+        switch_ns = c.setpoint(1.0, 0.0, 0.0)
+        c.stream(0.6, vx=1.0, vy=0.0, vz=0.0)
+    finally:
+        os.kill(plant.proc.pid, signal.SIGCONT)
+    c.stream(0.2, vx=1.0, vy=0.0, vz=0.0)
+    end_ns = c.setpoint(0.0, 0.0, 0.0)
+    c.stream(0.3, vx=0.0, vy=0.0, vz=0.0)
+    p1 = c.wait("LOCAL_POSITION_NED")
+    moved = math.hypot(p1.x - p0.x, p1.y - p0.y)
+    expected = (end_ns - switch_ns) / 1e9  # 1 m/s from the first 1 m/s setpoint to the first zero
+    print(f"moved {moved:.3f} m, expected {expected:.3f} m (a plant applying the queue after the gap: 0 m, failsafe)")
+    assert moved == pytest.approx(expected, abs=0.03)
+    status = plant.status()
+    assert status["autopilot"].get("offboard_loss", 0) == 0
+    assert status["modes"] == {"OFFBOARD": 1}
+    assert status["counters"].get("catch_ups", 0) >= 1
