@@ -9,7 +9,10 @@ Frames and conventions
   vector of edge k = (tail, head) is z_k = p_tail - p_head, taken in NED with
   geo.geodetic_difference_ned (exactly antisymmetric, so both ends measure opposite vectors).
 - Each state is first extrapolated to the control instant with its own stamped NED velocity
-  (NOTES.md: at several m/s one 20 ms tick of measurement age costs 0.18 m of formation error).
+  (NOTES.md: at several m/s one 20 ms tick of measurement age costs 0.18 m of formation error),
+  plus config.hold_lead_s: the law (states, d(t), mu(t)) is evaluated at the middle of the
+  zero-order hold the vehicle flies until the next tick (scenario agents.hold_lead = 0.5 of a
+  period by default), which takes the hold error from first to second order.
 - The vector is then rotated into this agent's body frame by its own heading only (yaw psi):
   x forward, y right, z down. That is MAVLink's MAV_FRAME_BODY_NED for velocities, so the
   law's output goes to the vehicle unchanged. No common frame is ever used by the law.
@@ -77,8 +80,8 @@ class ControlOutput:
     """What one tick computed. command_body_m_s is (3,): forward, right, down (m/s)."""
 
     command_body_m_s: np.ndarray
-    t_s: float
-    edges: list[EdgeReport] = field(default_factory=list)
+    t_s: float  # mission time of the control instant
+    edges: list[EdgeReport] = field(default_factory=list)  # at the law's instant, t_s + hold_lead_s
     holding: bool = False
     hold_reason: str = ""
     stale_neighbours: list[int] = field(default_factory=list)
@@ -252,9 +255,14 @@ def compute_command(
             **common,
         )
 
-    s = float(scaling.s_of_t(config.scaling, t_s))
-    ds = float(scaling.ds_of_t(config.scaling, t_s))
-    f_rot = scaling.rotation_factor(config.scaling, t_s, config.scale_compensated_rotation)
+    # The law's instant: hold_lead_s after the tick (the middle of the zero-order hold the vehicle
+    # flies until the next tick, with the scenario's default), every state extrapolated there.
+    lead_ns = round(config.hold_lead_s * 1e9) if config.extrapolate else 0
+    at_ns = control_ns + lead_ns
+    t_law = t_s + lead_ns / 1e9
+    s = float(scaling.s_of_t(config.scaling, t_law))
+    ds = float(scaling.ds_of_t(config.scaling, t_law))
+    f_rot = scaling.rotation_factor(config.scaling, t_law, config.scale_compensated_rotation)
     dims = config.dims
     deg = len(config.edges)
     z_body = np.empty((deg, dims))
@@ -264,7 +272,7 @@ def compute_command(
     for row, e in enumerate(config.edges):
         tail = own if e.tail == me else neighbours[e.tail]
         head = own if e.head == me else neighbours[e.head]
-        z_ned = relative_ned_m(tail, head, control_ns, config.extrapolate)
+        z_ned = relative_ned_m(tail, head, at_ns, config.extrapolate)
         z_body[row] = body_from_ned(z_ned, own.yaw_rad)[:dims]
         role[row] = law.TAIL if e.tail == me else law.HEAD
         d[row] = (1.0 + s) * e.d_star_m
@@ -298,7 +306,7 @@ def compute_command(
     clipped = speed > config.max_speed_m_s
     u_cmd = u * (config.max_speed_m_s / speed) if clipped else u
     if dims == 2:
-        command = np.array([u_cmd[0], u_cmd[1], altitude_command_down_m_s(config, own, control_ns)])
+        command = np.array([u_cmd[0], u_cmd[1], altitude_command_down_m_s(config, own, at_ns)])
     else:
         command = np.asarray(u_cmd, dtype=float)
     return ControlOutput(

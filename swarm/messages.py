@@ -240,6 +240,9 @@ class AgentConfig(_Msg, kw_only=True):
     neighbour_timeout_s: Annotated[float, msgspec.Meta(gt=0)] = 0.5
     altitude_m: float = 10.0  # 2D: flight altitude above home, m
     extrapolate: bool = True
+    # The law is evaluated this long after the control instant (every state extrapolated there,
+    # and d(t), mu(t) taken there): half a period centres the zero-order hold the vehicle flies.
+    hold_lead_s: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.0
     max_speed_m_s: Annotated[float, msgspec.Meta(gt=0)] = 20.0
 
 

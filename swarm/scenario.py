@@ -90,6 +90,10 @@ class _Agents(_Section):
     rate_hz: float = 50.0
     altitude_m: float = 10.0
     neighbour_timeout_s: float = 0.5
+    # Where in the control period the law is evaluated (states extrapolated there): 0 = at the
+    # tick, 0.5 = the middle of the zero-order hold the vehicle then flies (a second-order hold
+    # error instead of a first-order one: 0.0087 m -> 0.0020 m on the paper square at 50 Hz).
+    hold_lead: float = 0.5
 
 
 class _File(_Section):
@@ -129,6 +133,7 @@ class Scenario:
     altitude_m: float
     neighbour_timeout_s: float
     rigidity: RigidityReport
+    hold_lead: float = 0.5  # fraction of the control period the law is evaluated ahead
     source_toml: str = ""
     path: Path | None = None
 
@@ -349,6 +354,11 @@ def _validate(file: _File, text: str, path: Path | None) -> Scenario:
         raise ScenarioError(f"agents.rate_hz = {rate_hz:g} must be <= 1000")
     altitude_m = _finite("agents.altitude_m", agents.altitude_m)
     timeout_s = _positive("agents.neighbour_timeout_s", agents.neighbour_timeout_s)
+    hold_lead = _finite("agents.hold_lead", agents.hold_lead)
+    if not 0.0 <= hold_lead <= 1.0:
+        raise ScenarioError(
+            f"agents.hold_lead = {hold_lead:g} must be in [0, 1] (a fraction of the control period)"
+        )
 
     initial, headings = _initial(file.initial, positions, edges)
     if m == 2 and altitude_m <= 0.0:
@@ -384,6 +394,7 @@ def _validate(file: _File, text: str, path: Path | None) -> Scenario:
         rate_hz=rate_hz,
         altitude_m=altitude_m,
         neighbour_timeout_s=timeout_s,
+        hold_lead=hold_lead,
         rigidity=report,
         source_toml=text,
         path=path,

@@ -98,13 +98,16 @@ def simulate(
     duration_s: float | None = None,
     rate_hz: float | None = None,
     measurement_age_s: float = 0.0,
+    hold_lead: float | None = None,
     design: Design | None = None,
     sample_hz: float = TRUTH_HZ,
 ) -> SimResult:
     """Simulate the scenario from its initial positions for duration_s (default the scenario's).
 
     rate_hz (sampled mode) defaults to the scenario's agents.rate_hz; measurement_age_s is how
-    old the positions the controller sees are (sampled mode only).
+    old the positions the controller sees are (sampled mode only); hold_lead (sampled, default
+    the scenario's agents.hold_lead) is where in the period the law is evaluated, as the agents
+    do: positions extrapolated there with the velocity being flown (not with a measurement age).
     """
     design = design if design is not None else design_formation(scenario)
     duration_s = scenario.duration_s if duration_s is None else float(duration_s)
@@ -134,7 +137,12 @@ def simulate(
         velocities = np.stack([u_of(t, p) for t, p in zip(times, positions, strict=True)])
     elif mode == "sampled":
         positions, velocities = _sampled(
-            scenario, u_of, times, rate_hz or scenario.rate_hz, measurement_age_s
+            scenario,
+            u_of,
+            times,
+            rate_hz or scenario.rate_hz,
+            measurement_age_s,
+            scenario.hold_lead if hold_lead is None else hold_lead,
         )
     else:
         raise SwarmError(f"unknown mode {mode!r} (continuous or sampled)")
@@ -149,6 +157,7 @@ def _sampled(
     times: np.ndarray,
     rate_hz: float,
     age_s: float,
+    hold_lead: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Zero-order hold at rate_hz; plant steps of 1 / (rate_hz * k), k = round(PLANT_HZ / rate_hz)."""
     if rate_hz <= 0:
@@ -156,6 +165,9 @@ def _sampled(
     substeps = max(1, round(PLANT_HZ / rate_hz))
     dt_s = 1.0 / (rate_hz * substeps)
     lag_steps = age_s / dt_s
+    # Like an agent: extrapolate to the law's instant with the velocity being flown; an aged
+    # measurement is the model of not extrapolating, so it has no lead.
+    lead_s = hold_lead / rate_hz if age_s == 0 else 0.0
     # The plant's recent states, enough to look back age_s (linear between plant steps:
     # exact, velocities are constant within a step).
     history: deque[np.ndarray] = deque(maxlen=int(np.ceil(lag_steps)) + 2)
@@ -169,7 +181,8 @@ def _sampled(
         t_s = step * dt_s
         history.append(p.copy())
         if step % substeps == 0:
-            u = u_of(t_s, _look_back(history, lag_steps, step))
+            seen = _look_back(history, lag_steps, step)
+            u = u_of(t_s + lead_s, seen + u * lead_s) if lead_s else u_of(t_s, seen)
         # Samples inside this plant step: exact, the velocity is constant over the step.
         while next_sample < len(times) and times[next_sample] < t_s + dt_s - 1e-12:
             out_p[next_sample] = p + u * (times[next_sample] - t_s)
@@ -261,7 +274,7 @@ def write_run(
 
 def main(argv: list[str]) -> int:
     """`swarm sim SCENARIO [--out DIR] [--duration S] [--mode continuous|sampled] [--rate HZ]
-    [--measurement-age S]`"""
+    [--measurement-age S] [--hold-lead F]`"""
     parser = argparse.ArgumentParser(
         prog="swarm sim", description="One-process vectorized simulation."
     )
@@ -283,6 +296,12 @@ def main(argv: list[str]) -> int:
         "--measurement-age", type=float, default=0.0, help="age of measurements, s (sampled)"
     )
     parser.add_argument(
+        "--hold-lead",
+        type=float,
+        default=None,
+        help="fraction of the period the law is evaluated ahead (sampled; default agents.hold_lead)",
+    )
+    parser.add_argument(
         "--method", choices=("per_agent", "kernel"), default="per_agent", help="design method"
     )
     parser.add_argument("--fleet", default="sim", help="fleet name in the MCAP keys")
@@ -296,6 +315,7 @@ def main(argv: list[str]) -> int:
             duration_s=args.duration,
             rate_hz=args.rate,
             measurement_age_s=args.measurement_age,
+            hold_lead=args.hold_lead,
             design=design,
         )
         out = args.out or Path("runs") / f"{scenario.name}-sim-{time.strftime('%Y%m%d-%H%M%S')}"

@@ -83,7 +83,8 @@ def test_compensated_rotation_keeps_w(paper):
 
 
 def test_sampled_numbers_of_the_notes(paper):
-    fresh = simulate(paper, "sampled")
+    # NOTES.md evaluates the law at the tick (hold_lead 0).
+    fresh = simulate(paper, "sampled", hold_lead=0.0)
     stale = simulate(paper, "sampled", measurement_age_s=0.02)
     fresh_e = fresh.steady_state_max_abs_error_m(10.0)
     stale_e = stale.steady_state_max_abs_error_m(10.0)
@@ -91,6 +92,27 @@ def test_sampled_numbers_of_the_notes(paper):
     assert 0.15 < stale_e < 0.21  # NOTES.md: 0.18 m
     # the zero-order hold: the command is constant between 50 Hz ticks
     assert np.allclose(np.diff(fresh.positions_m[:3], axis=0)[0], fresh.velocities_m_s[0] * 0.02)
+
+
+def test_evaluating_the_law_mid_hold_takes_the_hold_error_to_second_order(paper):
+    """The scenario default (agents.hold_lead = 0.5): the law evaluated at the middle of the
+    period the vehicle flies the command (positions extrapolated there with the velocity being
+    flown), as the agents do. The error falls ~4x at 50 Hz and ~4x again per halved period (second
+    order), where the tick-time hold falls ~2x (first order)."""
+    assert paper.hold_lead == 0.5
+    errors = {}
+    for lead in (0.0, 0.5):
+        for rate in (50.0, 100.0):
+            r = simulate(paper, "sampled", rate_hz=rate, hold_lead=lead)
+            errors[lead, rate] = r.steady_state_max_abs_error_m(10.0)
+    print(errors)
+    assert errors[0.5, 50.0] < errors[0.0, 50.0] / 3
+    assert 1.7 < errors[0.0, 50.0] / errors[0.0, 100.0] < 2.3
+    assert errors[0.5, 50.0] / errors[0.5, 100.0] > 3.0
+    mid = simulate(paper, "sampled")
+    measured = angular_velocity_2d(mid)[mid.times_s >= 10.0]
+    expected = W_PAPER_RAD_S / np.asarray(scale_of_t(paper.scaling, mid.times_s[mid.times_s >= 10.0]))
+    assert abs(np.mean(measured) / np.mean(expected) - 1.0) < 1e-3
 
 
 def test_tetrahedron_translates_spins_and_scales():
