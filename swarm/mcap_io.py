@@ -7,7 +7,8 @@ Layout of a run file:
 - the Foxglove extras (swarm/<fleet>/viz/...) carry the official Foxglove schemas by exact name;
 - zstd chunks, closed at least every `chunk_flush_s` seconds (wall time), so a writer killed
   with SIGKILL loses at most about that much: every closed chunk is readable afterwards;
-- metadata records: "design" (written automatically with every DesignRecord, {"json": ...}),
+- metadata records: "design" (written automatically with every DesignRecord, {"json": ...};
+  a payload on the design key that does not decode as one is written, not made metadata),
   "scenario" ({"toml": ..., "path": ...}) and whatever the writer's user adds.
 
 The readers walk the file front to back (no summary needed), so they work on complete files and
@@ -34,7 +35,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from swarm import keys
-from swarm.errors import RecordingError
+from swarm.errors import RecordingError, WireError
 from swarm.messages import (
     AgentConfig,
     AgentState,
@@ -44,6 +45,7 @@ from swarm.messages import (
     DesignRecord,
     FleetCommand,
     TruthFrame,
+    decode,
     encode,
     json_schema,
 )
@@ -181,6 +183,15 @@ def _chunks_match(topic: list[str], pattern: list[str]) -> bool:
     return False
 
 
+def _is_design(payload: bytes) -> bool:
+    """True if the payload decodes as a DesignRecord (so it is valid UTF-8 JSON too)."""
+    try:
+        decode(payload, DesignRecord)
+    except WireError:
+        return False
+    return True
+
+
 class RunWriter:
     """Writes a run to MCAP: one channel per key, per-channel sequence numbers, zstd chunks.
 
@@ -252,7 +263,7 @@ class RunWriter:
 
         log_time_ns is the receive (or simulation) time, publish_time_ns the message's own
         stamp (default: log_time_ns). A DesignRecord on ground/design also becomes the
-        metadata record "design".
+        metadata record "design"; any other payload there (garbage) is only written.
         """
         if isinstance(msg, msgspec.Struct):
             try:
@@ -279,7 +290,7 @@ class RunWriter:
                 sequence=seq & 0xFFFFFFFF,
             )
             self.counts[key] = self.counts.get(key, 0) + 1
-            if cid in self._design_channels:
+            if cid in self._design_channels and _is_design(payload):
                 self._metadata_locked(DESIGN_METADATA, {"json": payload.decode(), "topic": key})
             self._maybe_flush_locked()
 

@@ -10,6 +10,10 @@ does the rest:
 - a DesignRecord becomes metadata "design" too (RunWriter does that), and is kept to draw the
   formation's edges in the Foxglove extras derived from the truth (swarm/foxglove.py);
 - `--scenario FILE` adds metadata "scenario" with the TOML text.
+Every sample is recorded as it came, garbage too: a payload the recorder cannot read (not
+JSON, nested too deep, a stamp outside MCAP's range, a design or truth that does not decode)
+is counted per topic as "undecodable" and recorded all the same; only a failing writer (the
+disk) ends a recording.
 
 SIGINT/SIGTERM finish the file cleanly; a SIGKILL loses at most the last ~chunk_flush_s
 (`swarm recover` makes such a file valid). An existing --out is never clobbered: a restarted
@@ -63,6 +67,9 @@ class _Stamp(msgspec.Struct):
 
 
 _stamp_decoder = msgspec.json.Decoder(_Stamp)
+# What a decode of a hostile payload raises: skipping deeply nested unknown fields recurses.
+_DECODE_ERRORS = (msgspec.DecodeError, msgspec.ValidationError, RecursionError)
+_MAX_STAMP_NS = 2**63 - 1
 
 
 def next_free_path(path: str | Path) -> Path:
@@ -87,6 +94,7 @@ class RecorderSummary:
     max_queue: int = 0
     process_cpu_s: float = 0.0  # CPU time of this process so far (all threads)
     topics: dict[str, dict[str, int]] = field(default_factory=dict)
+    viz_skipped: int = 0  # truth frames the Foxglove extras could not be drawn from
     error: str = ""
 
     @property
@@ -103,6 +111,7 @@ class RecorderSummary:
             "max_queue": self.max_queue,
             "process_cpu_s": round(self.process_cpu_s, 4),
             "topics": self.topics,
+            "viz_skipped": self.viz_skipped,
             "error": self.error,
         }
 
@@ -119,6 +128,8 @@ class RecorderSummary:
                 f"  {topic:<{width}}  {t['count']:>8}  {t['gaps']:>6}  {t['reordered']:>6}"
                 f"  {t['undecodable']:>5}"
             )
+        if self.viz_skipped:
+            lines.append(f"  {self.viz_skipped} truth frames could not be drawn (no Foxglove extras)")
         if self.error:
             lines.append(f"  error: {self.error}")
         return "\n".join(lines)
@@ -168,6 +179,7 @@ class Recorder:
         self._token: Any = None
         self._started_ns = 0
         self._max_queue = 0
+        self._viz_skipped = 0
         self.error = ""
         self.failed = threading.Event()
 
@@ -263,6 +275,7 @@ class Recorder:
             max_queue=self._max_queue,
             process_cpu_s=time.process_time(),
             topics=topics,
+            viz_skipped=self._viz_skipped,
             error=self.error,
         )
 
@@ -306,14 +319,22 @@ class Recorder:
             self.failed.set()
 
     def _handle(self, writer: RunWriter, key: str, payload: bytes, recv_ns: int, kind: Any) -> None:
+        """Record one sample as it came; what cannot be read of it is counted, never raised.
+
+        Only the writer's own errors (a failing disk) propagate and end the recording.
+        """
         if kind != zenoh.SampleKind.PUT:
             return
+        bad = False
         try:
             head = _stamp_decoder.decode(payload)
-        except (msgspec.DecodeError, msgspec.ValidationError):
+        except _DECODE_ERRORS:  # RecursionError: nesting deeper than the interpreter's limit
             head = _Stamp()
-            self._undecodable[key] = self._undecodable.get(key, 0) + 1
+            bad = True
         stamp = head.stamp_ns if head.stamp_ns is not None else head.issued_ns
+        if stamp is not None and not 0 <= stamp <= _MAX_STAMP_NS:
+            stamp = None  # MCAP times are uint64: a negative or huge stamp is unusable
+            bad = True
         writer.write(key, payload, recv_ns, stamp if stamp is not None else recv_ns)
         if head.seq is not None:
             self._gaps.see(key, head.seq)
@@ -325,18 +346,30 @@ class Recorder:
             try:
                 self._viz.set_design(decode(payload, DesignRecord))
             except WireError:
-                self._undecodable[key] = self._undecodable.get(key, 0) + 1
+                bad = True
         elif kind_type is TruthFrame:
             try:
                 truth = decode(payload, TruthFrame)
             except WireError:
-                self._undecodable[key] = self._undecodable.get(key, 0) + 1
-                return
-            fleet = fleet_of_topic(key) or self.fleet
-            if fleet != self._viz.fleet:
-                self._viz.fleet = fleet
-            for viz_key, viz_payload in self._viz.from_truth(truth):
-                writer.write(viz_key, viz_payload, recv_ns, truth.stamp_ns)
+                bad = True
+            else:
+                self._write_viz(writer, key, truth, recv_ns)
+        if bad:
+            self._undecodable[key] = self._undecodable.get(key, 0) + 1
+
+    def _write_viz(self, writer: RunWriter, key: str, truth: TruthFrame, recv_ns: int) -> None:
+        fleet = fleet_of_topic(key) or self.fleet
+        if fleet != self._viz.fleet:
+            self._viz.fleet = fleet
+        try:
+            extras = self._viz.from_truth(truth)
+        except (ValueError, TypeError, ArithmeticError):
+            # A well-typed but odd frame (e.g. vectors of different lengths) the drawing
+            # cannot use: the frame itself is recorded, only its extras are skipped.
+            self._viz_skipped += 1
+            return
+        for viz_key, viz_payload in extras:
+            writer.write(viz_key, viz_payload, recv_ns, truth.stamp_ns)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -300,7 +300,8 @@ def verify(
             ident = keys.parse_agent_id(rec.topic)
             try:
                 head = _head_dec.decode(rec.data)
-            except (msgspec.DecodeError, msgspec.ValidationError):
+            except (msgspec.DecodeError, msgspec.ValidationError, RecursionError):
+                # RecursionError: garbage nested deeper than the interpreter's limit
                 bad_inputs.append(f"undecodable state on {rec.topic}")
                 continue
             if ident is not None and head.seq is not None and head.stamp_ns is not None:

@@ -7,7 +7,8 @@ Everything is measured from the recording itself:
   before the start, positions in world NED, 2D scenarios in the north-east plane with scenario
   x = north, y = east): e_k(t) = ||z_k(t)|| - (1 + s(t)) d_k*;
 - the loop from the agents' control reports (absent in a one-process simulation: null values);
-- message counts and missing sequence numbers per topic.
+- message counts, missing sequence numbers and undecodable messages (garbage that crossed the
+  wire and was recorded as it came) per topic.
 
 The mission is the truth with t >= 0, up to the first stop/land command after the start (when
 one is recorded). "The last half of the run" is t >= t_first + (t_last - t_first) / 2 of it.
@@ -22,9 +23,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import msgspec
 import numpy as np
@@ -52,6 +54,12 @@ from swarm.messages import (
 __all__ = ["RunData", "load_run", "load_design", "build_report", "format_report", "main"]
 
 
+# The control-report numbers the report keeps in int64 arrays: a bigger one (valid JSON, but
+# garbage) makes the message undecodable here instead of an OverflowError in the metrics.
+_Int64 = Annotated[int, msgspec.Meta(ge=-(2**63), le=2**63 - 1)]
+_StampNs = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
+
+
 class _Head(msgspec.Struct):
     seq: int | None = None
 
@@ -74,8 +82,8 @@ class _ControlHead(msgspec.Struct):
     """What the report reads of a ControlReport (the rest is skipped by the decoder)."""
 
     agent_id: int
-    seq: int
-    stamp_ns: int
+    seq: _Int64
+    stamp_ns: _StampNs
     t_s: float | None = None
     neighbours: list[_Nb] = []
     timing: _Timing = msgspec.field(default_factory=_Timing)
@@ -84,6 +92,9 @@ class _ControlHead(msgspec.Struct):
 
 _head_dec = msgspec.json.Decoder(_Head)
 _control_dec = msgspec.json.Decoder(_ControlHead)
+# What a decode of a recorded payload raises on garbage (RecursionError: nesting deeper than the
+# interpreter's limit, met while skipping the fields the partial decoders do not read).
+_UNDECODABLE = (WireError, msgspec.DecodeError, msgspec.ValidationError, RecursionError)
 
 
 @dataclass
@@ -181,7 +192,7 @@ def load_run(path: str | Path) -> RunData:
                 status = decode(rec.data, AgentStatus)
                 if run.t0_ns is None and status.mission_t0_ns is not None:
                     run.t0_ns = status.mission_t0_ns
-        except (WireError, msgspec.DecodeError, msgspec.ValidationError):
+        except _UNDECODABLE:
             run.undecodable[topic] = run.undecodable.get(topic, 0) + 1
     run.metadata = read_metadata(path)
     if run.design is None:
@@ -333,6 +344,83 @@ def _rotation_steps(z: np.ndarray, dims: int) -> np.ndarray:
     return out
 
 
+STALL_GAP_S = 0.06  # three 50 Hz periods without a truth frame or without an agent's tick
+STALL_SETTLE_S = 0.3  # gain 5: what a 0.1 s freeze leaves has decayed ~5x after 0.3 s
+
+
+def stall_intervals(
+    series_ns: Iterable[Sequence[int] | np.ndarray],
+    t0_ns: int,
+    gap_s: float = STALL_GAP_S,
+    settle_s: float = STALL_SETTLE_S,
+) -> list[tuple[float, float, float]]:
+    """(start, end, gap) in mission seconds after each stall of the machine.
+
+    A series is the truth stamps (the plant did not run) or one agent's tick stamps (its
+    vehicle flew its last command meanwhile); a gap of more than gap_s between consecutive
+    stamps is a stall, and its interval lasts until settle_s after the gap ended.
+    """
+    out: list[tuple[float, float, float]] = []
+    for stamps in series_ns:
+        arr = np.sort(np.asarray(stamps, dtype=np.int64))
+        if arr.size < 2:
+            continue
+        gaps = np.diff(arr)
+        for i in np.flatnonzero(gaps > gap_s * 1e9):
+            out.append(
+                (
+                    float(arr[i] - t0_ns) / 1e9,
+                    float(arr[i + 1] - t0_ns) / 1e9 + settle_s,
+                    float(gaps[i]) / 1e9,
+                )
+            )
+    return sorted(out)
+
+
+def freeze_allowance_m(t_s: np.ndarray, z: np.ndarray, longest_gap_s: float, h_s: float = 0.1) -> float:
+    """The edge error a freeze of longest_gap_s explains: 0.5 max|z''| T^2.
+
+    Frozen, both ends of an edge fly their last commands while z keeps its acceleration z''
+    (scaling and rotation). z'' is the second difference of the truth's edge vectors (K, E, 3)
+    resampled every h_s (wider than the 20 ms command steps, whose kinks are not the motion).
+    """
+    if t_s.size < 5 or longest_gap_s <= 0 or t_s[-1] - t_s[0] < 3 * h_s:
+        return 0.0
+    grid = np.arange(t_s[0], t_s[-1], h_s)
+    flat = z.reshape(z.shape[0], -1)
+    zr = np.stack([np.interp(grid, t_s, flat[:, j]) for j in range(flat.shape[1])], axis=1)
+    acc = (zr[2:] - 2 * zr[1:-1] + zr[:-2]) / h_s**2
+    acc = acc.reshape(acc.shape[0], *z.shape[1:])
+    return float(0.5 * np.max(np.linalg.norm(acc, axis=-1)) * longest_gap_s**2)
+
+
+def _stalls(run: RunData, geo: Geometry, abs_e: np.ndarray) -> dict[str, Any]:
+    """Where the machine did not run the loop, and the steady-state error outside it."""
+    # Mission time of the stamps: from t0, or (a run without a start command, e.g. swarm sim)
+    # the truth's own mission time.
+    if run.t0_ns is not None:
+        origin_ns = run.t0_ns
+    else:
+        origin_ns = int(np.median(run.truth_stamp_ns - np.round(run.truth_t * 1e9).astype(np.int64)))
+    series = [run.truth_stamp_ns] + [loop.stamp_ns for loop in run.loops.values()]
+    steady_t = geo.t[geo.steady]
+    lo, hi = float(steady_t[0]), float(steady_t[-1])
+    stalls = [s for s in stall_intervals(series, origin_ns) if s[1] >= lo and s[0] <= hi]
+    keep = np.ones(steady_t.size, dtype=bool)
+    for a, b, _gap in stalls:
+        keep &= ~((steady_t >= a) & (steady_t <= b))
+    worst = abs_e[geo.steady].max(axis=1)
+    longest = max((g for _a, _b, g in stalls), default=0.0)
+    st = geo.steady
+    return {
+        "count": len(stalls),
+        "longest_s": longest,
+        "excluded_fraction": float(1.0 - keep.mean()),
+        "steady_state_max_abs_error_m_outside": float(worst[keep].max()) if keep.any() else None,
+        "freeze_allowance_m": freeze_allowance_m(geo.t[st], geo.z[st], longest),
+    }
+
+
 def _formation(run: RunData, geo: Geometry, settle_tol_m: float | None) -> dict[str, Any]:
     design = run.design
     assert design is not None
@@ -384,6 +472,9 @@ def _formation(run: RunData, geo: Geometry, settle_tol_m: float | None) -> dict[
     scale_err = measured_scale - geo.scale
     return {
         "steady_state_max_abs_error_m": float(abs_e[steady].max()),
+        # The machine's stalls in the last half: the error outside them, and what the longest
+        # freeze explains (the error a shared, overloaded machine adds to the controller's).
+        "machine_stalls": _stalls(run, geo, abs_e),
         "rms_error_m": float(np.sqrt(np.mean(geo.errors[steady] ** 2))),
         "max_abs_error_m": float(abs_e.max()),
         "initial_max_abs_error_m": float(worst[0]),
@@ -600,6 +691,17 @@ def _fmt(x: Any, unit: str = "", digits: int = 4) -> str:
     return f"{x}{unit}"
 
 
+def _stall_line(st: dict[str, Any]) -> str:
+    if not st["count"]:
+        return "  machine stalls: none (no gap > 60 ms in the truth or any agent's ticks)"
+    return (
+        f"  machine stalls: {st['count']} (longest {_fmt(st['longest_s'] * 1e3, ' ms', 3)}): max |e|"
+        f" {_fmt(st['steady_state_max_abs_error_m_outside'], ' m')} outside them"
+        f" ({100 * st['excluded_fraction']:.0f}% left out); a freeze that long explains"
+        f" {_fmt(st['freeze_allowance_m'], ' m')}"
+    )
+
+
 def format_report(rep: dict[str, Any]) -> str:
     """A short human summary of a report dict."""
     lines = [
@@ -615,6 +717,7 @@ def format_report(rep: dict[str, Any]) -> str:
             "formation (truth):",
             f"  steady-state max |e| {_fmt(f['steady_state_max_abs_error_m'], ' m')}"
             f"  (t >= {_fmt(f['steady_state_from_s'], ' s')}), rms {_fmt(f['rms_error_m'], ' m')}",
+            _stall_line(f["machine_stalls"]),
             f"  initial max |e| {_fmt(f['initial_max_abs_error_m'], ' m')}, settling time"
             f" {_fmt(f['settling_time_s'], ' s')} (|e| < {_fmt(f['settling_threshold_m'], ' m')})",
             f"  angular velocity: design {w['design']}, expected {_fmt(w['expected_mean'])},"

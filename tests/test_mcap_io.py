@@ -156,6 +156,32 @@ def test_writer_refuses_bad_input(tmp_path):
         list(iter_messages(tmp_path / "text.mcap"))
 
 
+def test_only_a_design_record_on_the_design_key_becomes_metadata(tmp_path):
+    """Garbage on ground/design (not UTF-8, JSON that is no DesignRecord, nesting 100k deep)
+    is written as it came; the metadata "design" stays the last real DesignRecord."""
+    path = tmp_path / "run.mcap"
+    key = keys.ground_design("f")
+    garbage = [
+        b'\xff\xfe{"v": 1}',
+        b'{"v": 1, "fleet": "f"}',
+        b"[" * 100_000 + b"]" * 100_000,
+        encode(_design()).replace(b'"v":1', b'"v":2'),  # a design of another schema version
+    ]
+    with RunWriter(path) as w:
+        w.write(key, garbage[0], log_time_ns=1)  # before any design: no metadata at all
+        assert "design" not in read_metadata(path)
+        w.write(key, _design(), log_time_ns=2)
+        for n, payload in enumerate(garbage[1:], start=3):
+            w.write(key, payload, log_time_ns=n)
+        w.write(keys.agent_state("f", 1), _state(0), log_time_ns=9)  # the writer still works
+    assert [r.data for r in iter_records(path, [key])] == [garbage[0], encode(_design()), *garbage[1:]]
+    state = ReadState()
+    meta = read_metadata(path, state)
+    assert state.complete and not state.truncated
+    assert meta["design"] == {"json": encode(_design()).decode(), "topic": key}
+    assert summarize(path).messages == 6
+
+
 def _data_section_end(path) -> int:
     """Where the summary starts: cutting before it is what a killed writer leaves."""
     from mcap.records import Footer

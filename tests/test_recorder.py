@@ -445,6 +445,114 @@ def test_recorder_in_process_keeps_bad_payloads_as_they_came(tmp_path, fleet, ha
     assert bad.data == b"not json"  # recorded as it crossed the wire
 
 
+DEPTH = 100_000  # far beyond the interpreter's recursion limit (1000)
+
+
+def nested(depth: int = DEPTH, opener: bytes = b"[", closer: bytes = b"]") -> bytes:
+    return opener * depth + b"1" + closer * depth
+
+
+@pytest.mark.slow
+def test_recorder_process_survives_hostile_payloads_and_records_them_raw(tmp_path, procs, fleet):
+    """Real Zenoh puts of garbage a partial decode cannot survive (nesting 100k deep inside a
+    field it skips, stamps outside MCAP's range, non-UTF-8 and non-DesignRecord designs, a
+    well-typed truth frame the Foxglove extras cannot draw) into a real `swarm record`: every
+    payload is recorded as it came, each bad one counted once, and the recorder exits 0."""
+    import zenoh
+
+    from swarm import transport
+    from swarm.messages import (
+        AgentState,
+        AgentStatus,
+        DesignEdge,
+        MuComponents,
+        ScalingNone,
+        TruthFrame,
+        TruthVehicle,
+        encode,
+    )
+
+    design = DesignRecord(
+        fleet=fleet, scenario="hostile", stamp_ns=1, dims=2, positions=[[0.0, 0.0], [15.0, 0.0]],
+        gain=1.0, velocity=[0.0, 0.0], angular_velocity=0.0, scaling=ScalingNone(),
+        edges=[DesignEdge(id=1, tail=1, head=2, distance=15.0, mu=MuComponents(),
+                          mu_tilde=MuComponents())],
+    )
+    state = AgentState(agent_id=1, seq=1, stamp_ns=10**18, lat_deg=52.0, lon_deg=6.0, alt_m=10.0,
+                       velocity_ned_m_s=[0.0, 0.0, 0.0], yaw_rad=0.0)
+    clean = encode(state)
+    status = encode(AgentStatus(agent_id=1, stamp_ns=77, state="running"))
+    # Well-typed, but vehicle 2's position has 2 components: its edge cannot be drawn.
+    odd_truth = encode(TruthFrame(stamp_ns=5, t=0.0, vehicles=[
+        TruthVehicle(id=1, position=[0.0, 0.0, -10.0], velocity=[0.0, 0.0, 0.0], yaw=0.0),
+        TruthVehicle(id=2, position=[15.0, 0.0], velocity=[0.0, 0.0, 0.0], yaw=0.0)]))
+    f = fleet
+    junk_key = f"{keys.fleet_root(f)}/junk"
+    # (key, payload, counted as undecodable), in publishing order
+    sent = [
+        (keys.ground_design(f), encode(design), False),
+        (keys.agent_state(f, 1), clean[:-1] + b',"x":' + nested() + b"}", True),
+        (keys.fleet_cmd(f), nested(opener=b'{"a":', closer=b"}"), True),
+        (keys.ground_design(f), nested(), True),
+        (keys.ground_design(f), b'\xff\xfe{"v": 1}', True),  # not UTF-8
+        (keys.ground_design(f), b'{"v": 1, "stamp_ns": 3}', True),  # JSON, not a DesignRecord
+        (keys.plant_truth(f), b'{"stamp_ns": 4, "vehicles": ' + nested() + b"}", True),
+        (keys.plant_truth(f), odd_truth, False),
+        (keys.agent_status(f, 1), status.replace(b'"stamp_ns":77', b'"stamp_ns":-5'), True),
+        (keys.agent_control(f, 1), b'{"stamp_ns": %d, "seq": 1}' % (2**64 + 1), True),
+        (junk_key, nested(), True),
+        (keys.agent_state(f, 1), clean, False),  # the writer is still alive after all that
+    ]
+    assert b'"stamp_ns":-5' in sent[8][1]
+    out = tmp_path / "run.mcap"
+    rec = start_recorder(procs, "recorder", fleet, out, "--chunk-flush", "0.2")
+    with transport.open_session() as session:
+        pubs = {
+            key: session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                           reliability=zenoh.Reliability.RELIABLE)
+            for key in dict.fromkeys(k for k, _, _ in sent)
+        }
+        for pub in pubs.values():
+            wait_for(lambda pub=pub: pub.matching_status.matching, 20, "the recorder's subscription")
+        for key, payload, _ in sent:
+            pubs[key].put(payload)
+
+        def last_recorded() -> bool:
+            recs = list(iter_records(out, [keys.agent_state(f, 1)]))
+            return len(recs) == 2 and recs[-1].data == clean
+
+        wait_for(last_recorded, 30, "the clean state after the garbage in the file")
+        for pub in pubs.values():
+            pub.undeclare()
+    assert rec.poll() is None, procs.log("recorder")
+    os.killpg(rec.pid, signal.SIGINT)
+    assert rec.wait(30) == 0, procs.log("recorder")
+    log = procs.log("recorder")
+
+    info = summarize(out)
+    assert info.state.complete and not info.state.truncated
+    by_topic: dict[str, list[bytes]] = {}
+    for r in iter_records(out, lambda t: "/viz/" not in t):
+        by_topic.setdefault(r.topic, []).append(r.data)
+        if r.topic == keys.agent_status(f, 1):
+            assert r.publish_time_ns == r.log_time_ns  # the unusable stamp: the receive time
+    expected: dict[str, list[bytes]] = {}
+    for key, payload, _ in sent:
+        expected.setdefault(key, []).append(payload)
+    assert by_topic == expected  # every payload, byte for byte, in order
+
+    summary = json.loads(read_metadata(out)["recorder_summary"]["json"])
+    bad = {k: v["undecodable"] for k, v in summary["topics"].items()}
+    want: dict[str, int] = {}
+    for key, _, counted in sent:
+        want[key] = want.get(key, 0) + int(counted)
+    assert bad == want
+    assert summary["viz_skipped"] == 1 and summary["error"] == ""
+    assert "1 truth frames could not be drawn" in log
+    # The design metadata is the one DesignRecord; the garbage after it did not replace it.
+    assert decode(read_metadata(out)["design"]["json"], DesignRecord) == design
+
+
 def _tool_main(argv: list[str]) -> int:
     if argv and argv[0] == "fleet":
         return fleet_main(argv[1:])

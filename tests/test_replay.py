@@ -209,6 +209,41 @@ def test_verify_names_missing_inputs(recording, tmp_path):
     assert loose.agents[1].ok(0.05) and not loose.agents[4].ok(0.05) and not loose.ok
 
 
+@pytest.mark.slow
+def test_verify_names_hostile_recorded_payloads_and_goes_on(recording, tmp_path):
+    """The real recording with garbage added the way a recorder keeps it (raw, on the real
+    keys): nesting 100k deep, also inside a field the partial state decoder skips. Every tick
+    is still re-simulated exactly; the garbage is named, not raised."""
+    deep = b"[" * 100_000 + b"]" * 100_000
+    f = recording.fleet
+    state_key, control_key = keys.agent_state(f, 2), keys.agent_control(f, 1)
+    hostile = {
+        state_key: b'{"seq": 1, "stamp_ns": 2, "x": ' + deep + b"}",
+        control_key: deep,
+        keys.agent_config_active(f, 3): deep,
+        keys.agent_status(f, 4): deep,
+        keys.fleet_cmd(f): b'{"a":' * 100_000 + b"1" + b"}" * 100_000,
+    }
+    path = tmp_path / "hostile.mcap"
+    pending = dict(hostile)
+    with RunWriter(path) as w:
+        for rec in iter_records(recording.path):
+            w.write(rec.topic, rec.data, rec.log_time_ns, rec.publish_time_ns)
+            if rec.topic in pending:  # right after the first real one on the key
+                w.write(rec.topic, pending.pop(rec.topic), rec.log_time_ns, rec.publish_time_ns)
+    assert not pending
+    clean = verify(recording.path)
+    result = verify(path)
+    assert set(result.agents) == set(clean.agents) == {1, 2, 3, 4}
+    for i, verdict in result.agents.items():
+        assert verdict.mismatches == 0 and verdict.ticks == clean.agents[i].ticks > 0, i
+        assert f"undecodable state on {state_key}" in verdict.missing, i
+    assert result.agents[1].unverifiable == 1
+    assert any(m.startswith(f"undecodable control report on {control_key}")
+               for m in result.agents[1].missing)
+    assert not result.ok and "verify: FAIL" in result.text()  # garbage inputs are named
+
+
 def test_verify_without_control_reports_fails_clearly(tmp_path):
     path = tmp_path / "empty.mcap"
     with RunWriter(path) as w:

@@ -63,8 +63,9 @@ def _design(positions, edges, *, w=0.0, v=(0.0, 0.0), spec=None, compensated=Tru
     )
 
 
-def _write(path, design: DesignRecord, positions_at, *, duration_s=20.0, rate_hz=50, pre_start=3, design_on="channel"):
-    """Truth frames p(t) (n, 3) NED at rate_hz, with a few frames before the start (t null)."""
+def _write(path, design: DesignRecord, positions_at, *, duration_s=20.0, rate_hz=50, pre_start=3, design_on="channel", extra=None):
+    """Truth frames p(t) (n, 3) NED at rate_hz, with a few frames before the start (t null);
+    extra(writer) writes more before the file is closed."""
     n = len(design.positions)
     with RunWriter(path) as w:
         if design_on == "channel":
@@ -84,6 +85,8 @@ def _write(path, design: DesignRecord, positions_at, *, duration_s=20.0, rate_hz
                 ],
             )
             w.write(keys.plant_truth(FLEET), frame, stamp)
+        if extra is not None:
+            extra(w)
 
 
 def _rot2(theta: float) -> np.ndarray:
@@ -245,6 +248,42 @@ def test_design_from_metadata_and_missing_design(tmp_path):
         rep = build_report(bare, scenario=scn)
         assert rep["scenario"] == scn.name and rep["formation"]["rms_error_m"] is not None
         assert any("using the scenario's" in w for w in rep["warnings"])
+
+
+def test_hostile_recorded_payloads_are_counted_undecodable_and_the_report_goes_on(tmp_path):
+    """Garbage as a recorder keeps it (raw bytes on the real keys) in a real MCAP file: nesting
+    100k deep (inside fields the partial decoders skip, too), integers beyond int64, non-UTF-8.
+    The report counts each one and measures the formation as if they were not there."""
+    design = _design(SQUARE, SQUARE_EDGES)
+    deep = b"[" * 100_000 + b"]" * 100_000
+    stamp = T0_NS + 10**9
+    hostile = {
+        keys.agent_state(FLEET, 1): [b'{"seq": 1, "x": ' + deep + b"}", deep],
+        keys.agent_control(FLEET, 1): [
+            b'{"agent_id": 1, "seq": 1, "stamp_ns": %d, "x": %s}' % (stamp, deep),
+            b'{"agent_id": 1, "seq": %d, "stamp_ns": %d, "t_s": 1.0}' % (2**63, stamp),
+            b'{"agent_id": 1, "seq": 2, "stamp_ns": %d, "t_s": 1.0}' % (2**64 + 1),
+        ],
+        keys.plant_truth(FLEET): [deep],
+        keys.ground_design(FLEET): [deep, b'\xff{"v": 1}'],
+        keys.fleet_cmd(FLEET): [b'{"a":' * 100_000 + b"1" + b"}" * 100_000],
+        keys.agent_status(FLEET, 1): [deep],
+    }
+
+    def garbage(w: RunWriter) -> None:
+        for key, payloads in hostile.items():
+            for payload in payloads:
+                w.write(key, payload, stamp)
+
+    path = tmp_path / "hostile.mcap"
+    _write(path, design, _square_motion(design, 0.0), duration_s=2.0, extra=garbage)
+    rep = build_report(path)
+    for key, payloads in hostile.items():
+        assert rep["messages"][key]["undecodable"] == len(payloads), key
+    assert rep["messages_total"]["undecodable"] == sum(len(p) for p in hostile.values())
+    assert rep["formation"]["steady_state_max_abs_error_m"] < 1e-12  # the real design and truth
+    assert rep["loop"]["agents_reporting"] == 0  # no control report decoded
+    assert f"{sum(len(p) for p in hostile.values())} undecodable" in format_report(rep)
 
 
 def test_loop_metrics_from_control_reports(tmp_path):
