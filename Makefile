@@ -16,16 +16,16 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/swarm demo --out runs/demo
+	$(BIN)/swarm demo --out runs/demo --overwrite
 
 test: $(STAMP)
 	$(BIN)/python -m ruff check .
-	$(BIN)/python -m pytest -q -m "not load_sensitive"
+	$(BIN)/python -m pytest -q
 
-# The steady-state accuracy of whole distributed runs (< 0.05 m) depends on a machine that does
-# not stall every process for hundreds of ms; run it on a quiet machine.
+# The whole-run accuracy tests with the raw steady-state maximum held to < 0.05 m too, stalls of
+# the machine included (make test leaves the 0.5 s after each stall out): for a quiet machine.
 acceptance: $(STAMP)
-	$(BIN)/python -m pytest -q -m load_sensitive
+	SWARM_STRICT=1 $(BIN)/python -m pytest -q tests/test_agent.py tests/test_launcher.py
 
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow"

@@ -275,6 +275,12 @@ def _summarise(report: dict) -> list[str]:
         f"rms {_fmt(form.get('rms_error_m'))} m  "
         f"settling {_fmt(form.get('settling_time_s'))} s",
     ]
+    stalls = form.get("machine_stalls") or {}
+    if stalls.get("count"):
+        lines.append(
+            f"machine stalls {stalls['count']} (longest {1e3 * stalls['longest_s']:.0f} ms): "
+            f"max |e| {_fmt(stalls.get('steady_state_max_abs_error_m_outside'))} m outside them"
+        )
     if ang:
         lines.append(
             f"angular velocity design {_fmt(ang.get('design'))} rad/s "
@@ -308,6 +314,9 @@ def _parser(prog: str, demo: bool) -> argparse.ArgumentParser:
         "--duration", type=float, default=DEFAULT_DEMO_DURATION_S if demo else None,
         help="mission seconds (default: the scenario's duration_s)",
     )
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace an earlier run in --out (refused otherwise)"
+    )
     parser.add_argument("--fleet", default=None, help="fleet name (default: a fresh one)")
     parser.add_argument("--router", action="store_true", help="run through `swarm router` (clients)")
     parser.add_argument("--router-port", type=int, default=7447)
@@ -327,14 +336,29 @@ def _parser(prog: str, demo: bool) -> argparse.ArgumentParser:
     return parser
 
 
+RUN_FILES = ("run*.mcap", "report.json", "formation.png", "logs/*.log", "logs/exit_codes.json")
+
+
+def _prepare_out(out: Path, overwrite: bool) -> None:
+    """The run directory, empty of an earlier run's files (refused unless overwrite)."""
+    old = sorted(p for pattern in RUN_FILES for p in out.glob(pattern))
+    if old and not overwrite:
+        raise SwarmError(
+            f"--out {out} holds an earlier run ({', '.join(p.name for p in old[:3])}"
+            f"{', ...' if len(old) > 3 else ''}): choose another directory or pass --overwrite"
+        )
+    for p in old:
+        p.unlink()
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+
+
 def run(args: argparse.Namespace, scenario_path: Path) -> int:
     from swarm.scenario import load_scenario
 
     scenario = load_scenario(scenario_path)  # refuse a bad scenario before anything starts
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out = args.out or Path("runs") / f"{scenario.name}-{stamp}"
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "logs").mkdir(exist_ok=True)
+    _prepare_out(out, args.overwrite)
     fleet = keys.validate_fleet(args.fleet or f"run{os.getpid()}")
     zenoh_opts = transport.ZenohOptions.from_args(args)
     router_endpoint = None

@@ -26,6 +26,7 @@ from conftest import PY, REPO, Procs, free_port_base, new_fleet, wait_for
 from harness import (
     FleetHarness,
     FormationMetrics,
+    check_steady_state,
     design_angular_velocity,
     formation_metrics,
     max_edge_errors,
@@ -71,7 +72,7 @@ class Run:
 
 
 def _measure(h: FleetHarness, t0: int) -> FormationMetrics:
-    return formation_metrics(h.truth(), h.edges(), h.scaling(), t0, WINDOW)
+    return formation_metrics(h.truth(), h.edges(), h.scaling(), t0, WINDOW, reports=h.controls())
 
 
 def _mission(h: FleetHarness) -> tuple[int, FormationMetrics]:
@@ -208,18 +209,6 @@ def turned(tmp_path_factory):
 # --- the paper's motion -----------------------------------------------------------------------
 
 
-def check_steady_state(m: FormationMetrics, label: str) -> None:
-    text = (
-        f"{label}: steady-state max |e| {m.raw_steady_state_max_abs_error_m:.4f} m, angular velocity "
-        f"{m.angular_velocity_rad_s:.5f} rad/s, side {m.side_m.min():.2f}..{m.side_m.max():.2f} m "
-        f"({m.plant_stalls} plant stalls > 60 ms in the window)"
-    )
-    print(text)
-    # A spike with many plant stalls is the machine's (every process descheduled together).
-    assert m.raw_steady_state_max_abs_error_m < 0.05, text
-
-
-@pytest.mark.load_sensitive
 def test_paper_square_converges_to_the_papers_motion(paper):
     m = paper.metrics
     check_steady_state(m, "paper square")
@@ -304,7 +293,6 @@ def test_lifecycle_transitions_and_commands(paper):
 # --- headings, and a neighbour killed and restarted -------------------------------------------
 
 
-@pytest.mark.load_sensitive
 def test_initial_headings_do_not_change_the_formation_motion(paper, turned):
     a, b = paper.metrics, turned.metrics
     check_steady_state(b, "other headings")
@@ -321,7 +309,8 @@ def test_initial_headings_do_not_change_the_formation_motion(paper, turned):
     dh = np.interp(t, a.t_s, a.heading_rad) - np.interp(t, b.t_s, b.heading_rad)
     heading_gap = float(np.max(np.abs(np.angle(np.exp(1j * dh)))))
     print(f"runs differ by at most {centroid_gap:.3f} m (centroid) and {heading_gap:.4f} rad (heading)")
-    assert centroid_gap < 0.3 and heading_gap < 0.01
+    # 0.03 rad is 0.3 m at the square's 10.6 m half-diagonal: the centroid's tolerance.
+    assert centroid_gap < 0.3 and heading_gap < 0.03
     # The vehicles really did fly with other headings (yaw rate 0 kept them).
     yaws = {v.id: v.yaw for v in turned.harness.truth()[-1].vehicles}
     for i, deg in enumerate(TURNED_HEADINGS_DEG, start=1):
