@@ -68,6 +68,7 @@ class AgentView:
     stale_neighbours: tuple[int, ...] = ()
     status_age_s: float | None = None
     note: str = ""
+    dropped: int | None = None  # the agent's dropped messages in all (AgentStatus.dropped)
 
 
 @dataclass(frozen=True)
@@ -243,6 +244,7 @@ def build_snapshot(
                 stale_neighbours=stale,
                 status_age_s=_age_s(now_ns, status.stamp_ns) if status is not None else None,
                 note="; ".join(notes),
+                dropped=sum(status.dropped.values()) if status is not None else None,
             )
         )
 
@@ -440,7 +442,7 @@ def render_screen(snap: MonitorSnapshot, width: int = 100) -> list[str]:
 
 
 def summary_line(snap: MonitorSnapshot) -> str:
-    """One line per second for logs: time, states, formation."""
+    """One line per second for logs: time, states, formation, each agent's dropped messages."""
     t = snap.mission_time_s
     if t is None:
         when = "t -"
@@ -451,7 +453,10 @@ def summary_line(snap: MonitorSnapshot) -> str:
         when = f"t {t:.1f} s"
     counts = snap.state_counts()
     states = ", ".join(f"{n} {s}" for s, n in sorted(counts.items())) or "no agents"
-    return f"{when} | agents: {states} | {_formation_line(snap)}"
+    line = f"{when} | agents: {states} | {_formation_line(snap)}"
+    if snap.agents:
+        line += " | dropped " + " ".join(f"{a.agent_id}:{_fmt(a.dropped, 'd')}" for a in snap.agents)
+    return line
 
 
 # --- I/O -------------------------------------------------------------------------------------

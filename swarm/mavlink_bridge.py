@@ -26,13 +26,26 @@ until the origin is known.
 MAVLink 2 signing: `key=<32 bytes>` signs everything sent and rejects unsigned packets (they are
 counted as bad data). Errors are VehicleError naming the vehicle and, for a refusal, the
 command and its MAV_RESULT.
+
+Foreign traffic (anyone can send to the agent's port): on UDP connections (udpin:, udpout:,
+udp:, udpbcast:) the bridge reads the socket itself (1 MB receive buffer) and parses each
+datagram on its own, so a truncated or garbled datagram cannot swallow the next one. Once the
+vehicle's first HEARTBEAT arrived, datagrams from any other address are dropped unparsed (a
+flood costs a recvfrom each, not a parse); the link moves to a new address only after the
+vehicle's address has been silent for `relock_after_s` and a valid autopilot HEARTBEAT of the
+same system id comes from it. Messages from another system id and COMMAND_ACKs addressed to
+another system/component are ignored. All of it is counted: `stats.dropped_counts()` is what
+AgentStatus.dropped carries (mavlink_bad_data, mavlink_foreign_address, mavlink_foreign_system,
+mavlink_foreign_ack). Other connections (serial, tcp) are read through pymavlink as before.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import math
 import os
+import select
 import socket
 import threading
 import time
@@ -186,6 +199,21 @@ class LinkStats:
     heartbeats: int = 0
     callback_errors: int = 0
     by_type: dict[str, int] = field(default_factory=dict)
+    # Dropped foreign traffic: datagrams from another address once the vehicle is known,
+    # messages from another system id, COMMAND_ACKs addressed to someone else.
+    foreign_address: int = 0
+    foreign_system: int = 0
+    foreign_ack: int = 0
+
+    def dropped_counts(self) -> dict[str, int]:
+        """The nonzero drop counters, named as AgentStatus.dropped names them."""
+        counts = {
+            "mavlink_bad_data": self.bad_data,
+            "mavlink_foreign_address": self.foreign_address,
+            "mavlink_foreign_system": self.foreign_system,
+            "mavlink_foreign_ack": self.foreign_ack,
+        }
+        return {k: v for k, v in counts.items() if v}
 
 
 class BootClockMap:
@@ -307,8 +335,16 @@ class _FixedDestination:
             pass  # UDP: an unreachable vehicle shows up as missing heartbeats, not as send errors
 
 
+_UDP_RCVBUF_BYTES = 1 << 20
+_UDP_BATCH = 512  # datagrams read per wake-up before the reader sends its own heartbeat
+
+
 class VehicleLink:
     """One MAVLink vehicle. A context manager; opening binds the socket and starts the reader."""
+
+    # Datagrams from a new address are considered (for a vehicle that restarted elsewhere) only
+    # after the vehicle's address has been silent this long.
+    relock_after_s = 3.0
 
     def __init__(
         self,
@@ -356,6 +392,10 @@ class VehicleLink:
         self._state: VehicleState | None = None
         self._updates = 0
         self._last_heartbeat_sent = 0.0
+        self._udp: Any = None  # the pymavlink UDP socket the bridge reads itself
+        self._vehicle_addr: tuple[str, int] | None = None
+        self._vehicle_seen = 0.0  # time.monotonic() of the vehicle address's last datagram
+        self.rcvbuf_bytes = 0  # the UDP receive buffer the kernel granted
         # Called in the reader thread with every new state (keep it short: it delays reading).
         self.on_state: Callable[[VehicleState], None] | None = None
 
@@ -399,6 +439,15 @@ class VehicleLink:
         except Exception as exc:  # pymavlink raises OSError, ValueError, SerialException...
             raise VehicleError(f"cannot open MAVLink connection {self.connection!r}: {exc}") from None
         conn.mav.robust_parsing = True
+        self._udp = None
+        self._vehicle_addr = None
+        if isinstance(conn, mavutil.mavudp):
+            self._udp = conn.port
+            try:
+                self._udp.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _UDP_RCVBUF_BYTES)
+                self.rcvbuf_bytes = self._udp.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+            except OSError as exc:
+                _log.warning("%s: cannot enlarge the UDP receive buffer: %r", self.name, exc)
         if self.out is not None:
             sock = getattr(conn, "port", None)
             if sock is None or not hasattr(sock, "sendto"):
@@ -436,7 +485,15 @@ class VehicleLink:
 
     # --- reading -----------------------------------------------------------------------------
 
+    @property
+    def vehicle_address(self) -> tuple[str, int] | None:
+        """The UDP address the vehicle sends from (None until its first heartbeat, or not UDP)."""
+        return self._vehicle_addr
+
     def _reader(self) -> None:
+        if self._udp is not None:
+            self._read_udp()
+            return
         conn = self._conn
         while not self._stop.is_set():
             try:
@@ -451,6 +508,124 @@ class VehicleLink:
                 self.stats.bad_data_reason = repr(exc)[:200]
             self._maybe_send_heartbeat()
 
+    def _read_udp(self) -> None:
+        sock = self._udp
+        buf = bytearray(65536)
+        view = memoryview(buf)
+        while not self._stop.is_set():
+            try:
+                ready, _, _ = select.select([sock], [], [], 0.05)
+                for _ in range(_UDP_BATCH if ready else 0):
+                    try:
+                        n, addr = sock.recvfrom_into(buf)
+                    except (BlockingIOError, InterruptedError):
+                        break
+                    except OSError as exc:
+                        if exc.errno == errno.ECONNREFUSED:  # an ICMP error (udpbcast connects)
+                            continue
+                        raise
+                    self._datagram(view[:n], addr, self.clock.now_ns())
+            except Exception as exc:  # the reader must survive anything a datagram does
+                self.stats.bad_data += 1
+                self.stats.bad_data_reason = repr(exc)[:200]
+            self._maybe_send_heartbeat()
+
+    def _datagram(self, data: memoryview, addr: tuple[str, int], recv_ns: int) -> None:
+        """One UDP datagram: filtered by its source address, then parsed on its own."""
+        vehicle = self._vehicle_addr
+        now = time.monotonic()
+        relock = False
+        if vehicle is not None:
+            if addr == vehicle:
+                self._vehicle_seen = now
+            elif now - self._vehicle_seen < self.relock_after_s:
+                self.stats.foreign_address += 1
+                return
+            else:
+                relock = True  # the vehicle went silent: is this it, from a new address?
+        msgs = self._parse_datagram(bytes(data))
+        if relock:
+            if not any(self._is_vehicle_heartbeat(m) for m in msgs):
+                self.stats.foreign_address += 1
+                return
+            _log.warning("%s: now sends from %s:%d (was %s:%d)", self.name, *addr, *vehicle)
+            self._lock_address(addr)
+        elif vehicle is None:
+            self._remember_client(addr)
+        conn = self._conn
+        for msg in msgs:
+            if msg.get_type() != "BAD_DATA":
+                conn.post_message(msg)
+            self._handle(msg, recv_ns, addr)
+
+    def _parse_datagram(self, data: bytes) -> list[Any]:
+        """Every message of one datagram, parsed from an empty parser.
+
+        A frame that does not end inside the datagram (truncated, or a bogus header whose length
+        runs past the end) is skipped one byte at a time, so frames behind it still parse; the
+        datagram then counts once as bad data.
+        """
+        mav = self._conn.mav
+        msgs: list[Any] = []
+        damaged = 0
+        try:
+            chunk = data
+            while True:
+                msg = mav.parse_char(chunk)
+                chunk = b""
+                if msg is None:
+                    if mav.buf_len() == 0:
+                        break
+                    damaged = damaged or mav.buf_len()
+                    mav.buf_index += 1  # resynchronise past this frame's start byte
+                    mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+                    mav.have_prefix_error = False
+                elif not (damaged and msg.get_type() == "BAD_DATA"):  # resync noise: counted once
+                    msgs.append(msg)
+            if damaged:
+                self.stats.bad_data += 1
+                self.stats.bad_data_reason = f"incomplete frame ({damaged} bytes left in a datagram)"
+        except Exception as exc:  # pymavlink raises more than MAVError on hostile input
+            self.stats.bad_data += 1
+            self.stats.bad_data_reason = repr(exc)[:200]
+        finally:
+            mav.buf = bytearray()
+            mav.buf_index = 0
+            mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+            mav.have_prefix_error = False
+        return msgs
+
+    def _is_vehicle_heartbeat(self, msg: Any) -> bool:
+        return (
+            msg.get_type() == "HEARTBEAT"
+            and msg.get_srcSystem() == self._system_id
+            and msg.get_srcComponent() == 1
+            and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID
+        )
+
+    def _remember_client(self, addr: tuple[str, int]) -> None:
+        # What pymavlink's own recv() does, so its write() answers as before the vehicle is known.
+        conn = self._conn
+        if conn.udp_server:
+            if addr not in conn.clients:
+                with self._send_lock:
+                    conn.clients.add(addr)
+            conn.clients_last_alive[addr] = time.time()
+        elif conn.broadcast:
+            conn.last_address = addr
+
+    def _lock_address(self, addr: tuple[str, int]) -> None:
+        """From now on only `addr` is the vehicle; without out=, replies go only there too."""
+        self._vehicle_addr = addr
+        self._vehicle_seen = time.monotonic()
+        conn = self._conn
+        with self._send_lock:
+            if conn.udp_server:
+                conn.clients = {addr}
+                conn.clients_last_alive = {addr: time.time()}
+            elif conn.broadcast:
+                conn.last_address = addr
+
     def _maybe_send_heartbeat(self) -> None:
         now = time.monotonic()
         if self.heartbeat_period_s > 0 and now - self._last_heartbeat_sent >= self.heartbeat_period_s:
@@ -464,19 +639,22 @@ class VehicleLink:
                 mavlink.MAV_STATE_ACTIVE,
             )
 
-    def _handle(self, msg: Any, recv_ns: int) -> None:
+    def _handle(self, msg: Any, recv_ns: int, addr: tuple[str, int] | None = None) -> None:
         kind = msg.get_type()
         if kind == "BAD_DATA":
             self.stats.bad_data += 1
             self.stats.bad_data_reason = str(getattr(msg, "reason", ""))[:200]
             return
         src = msg.get_srcSystem()
+        ours = self._system_id if self._system_id is not None else self.expected_system
+        if ours is not None and src != ours:
+            self.stats.foreign_system += 1
+            if kind == "HEARTBEAT":
+                self.stats.by_type["FOREIGN_HEARTBEAT"] = self.stats.by_type.get("FOREIGN_HEARTBEAT", 0) + 1
+            return
         if kind == "HEARTBEAT":
             if msg.get_srcComponent() != 1 or msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
                 return  # another GCS or a companion computer, not the autopilot
-            if self.expected_system is not None and src != self.expected_system:
-                self.stats.by_type["FOREIGN_HEARTBEAT"] = self.stats.by_type.get("FOREIGN_HEARTBEAT", 0) + 1
-                return
             with self._cond:
                 if self._system_id is None:
                     self._system_id = src
@@ -484,8 +662,10 @@ class VehicleLink:
                 self._heartbeat_ns = recv_ns
                 self.stats.heartbeats += 1
                 self._cond.notify_all()
+            if addr is not None and self._vehicle_addr is None:
+                self._lock_address(addr)
             return
-        if self._system_id is None or src != self._system_id:
+        if self._system_id is None:
             return
         self.stats.received += 1
         self.stats.by_type[kind] = self.stats.by_type.get(kind, 0) + 1
@@ -506,6 +686,12 @@ class VehicleLink:
         elif kind == "ATTITUDE":
             self._attitude = msg
         elif kind == "COMMAND_ACK":
+            # MAVLink 2 extensions, 0 (= everyone) from senders that do not fill them.
+            if int(getattr(msg, "target_system", 0)) not in (0, self.source_system) or int(
+                getattr(msg, "target_component", 0)
+            ) not in (0, self.source_component):
+                self.stats.foreign_ack += 1
+                return
             with self._cond:
                 self._ack_counter += 1
                 self._acks[int(msg.command)] = (int(msg.result), recv_ns, self._ack_counter)

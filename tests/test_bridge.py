@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import socket
+import threading
 import time
 
 import numpy as np
@@ -21,11 +22,12 @@ from swarm.mavlink_bridge import (
     default_connection,
     default_out,
     load_key,
+    mavlink,
     parse_out,
     px4_mode_name,
 )
 
-N_VEHICLES = 4
+N_VEHICLES = 5
 
 
 def start_plant(procs, name: str, vehicles: int, extra: list[str] = ()) -> tuple[int, int]:
@@ -179,20 +181,232 @@ def test_body_velocity_follows_the_heading_then_hold_and_land(plant):
         wait_for(lambda: link.mode_name == "AUTO.LAND", 5, "LAND")
 
 
+def frame(name: str, sysid: int = 7, compid: int = 1, **fields) -> bytes:
+    """One encoded MAVLink 2 frame (fields default to 0)."""
+    mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    cls = getattr(mavlink, f"MAVLink_{name.lower()}_message")
+    lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
+    kinds = dict(zip(cls.fieldnames, cls.fieldtypes, strict=True))
+    values = {}
+    for f in cls.fieldnames:
+        n = lengths[f]
+        default = 0 if not n else (b"" if kinds[f] == "char" else [0] * n)
+        values[f] = fields.get(f, default)
+    return cls(**values).pack(mav)
+
+
+def heartbeat(sysid: int = 7, armed: bool = False, custom_mode: int = PX4_HOLD) -> bytes:
+    base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+    return frame("HEARTBEAT", sysid, type=mavlink.MAV_TYPE_QUADROTOR, autopilot=mavlink.MAV_AUTOPILOT_PX4,
+                 base_mode=base, custom_mode=custom_mode, system_status=mavlink.MAV_STATE_STANDBY,
+                 mavlink_version=3)
+
+
+def position(boot_ms: int, x: float, sysid: int = 7) -> bytes:
+    """ATTITUDE + LOCAL_POSITION_NED in one datagram (as the plant batches them)."""
+    return (frame("ATTITUDE", sysid, time_boot_ms=boot_ms, yaw=0.5)
+            + frame("LOCAL_POSITION_NED", sysid, time_boot_ms=boot_ms, x=x, z=-5.0))
+
+
+def hostile_datagrams(sysid: int) -> list[bytes]:
+    """What a foreign sender sprays: every one must be dropped and counted, never believed."""
+    return [
+        heartbeat(sysid=sysid, armed=True),  # a spoofed heartbeat of the vehicle itself
+        heartbeat(sysid=sysid + 50, armed=True),  # another system
+        position(10**9, 999.0, sysid=sysid),
+        b"\xfd\x09garbage-that-is-not-mavlink",
+        b"\x00" * 40,
+        heartbeat(sysid=sysid)[:7],  # truncated frames
+        position(5, 1.0, sysid=sysid)[:30],
+        frame("COMMAND_ACK", sysid, command=mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+              result=mavlink.MAV_RESULT_DENIED, target_system=99, target_component=1),
+    ]
+
+
+class FakeVehicle:
+    """A PX4-like vehicle on a real UDP socket: sends what the test says, answers COMMAND_LONG."""
+
+    def __init__(self, link_port: int, sysid: int = 7) -> None:
+        self.sysid = sysid
+        self.dest = ("127.0.0.1", link_port)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.05)
+        self.address = self.sock.getsockname()
+        self.parser = mavlink.MAVLink(None)
+        self.parser.robust_parsing = True
+        self.commands: list = []
+        self.received = 0  # datagrams from the link
+        self.answer: list[bytes] = []  # extra datagrams sent before each real ACK
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def send(self, data: bytes) -> None:
+        self.sock.sendto(data, self.dest)
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data, _ = self.sock.recvfrom(65536)
+            except (TimeoutError, OSError):
+                continue
+            self.received += 1
+            for msg in self.parser.parse_buffer(data) or []:
+                if msg.get_type() != "COMMAND_LONG" or msg.target_system != self.sysid:
+                    continue
+                self.commands.append(msg)
+                for extra in self.answer:
+                    self.send(extra)
+                self.send(frame("COMMAND_ACK", self.sysid, command=msg.command, result=mavlink.MAV_RESULT_ACCEPTED,
+                                target_system=msg.get_srcSystem(), target_component=msg.get_srcComponent()))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+        self.sock.close()
+
+
+def test_foreign_traffic_is_dropped_counted_and_per_datagram_parsing_survives_truncation():
+    port = free_port_base(1)
+    link = VehicleLink(f"udpin:127.0.0.1:{port}", system_id=7, heartbeat_period_s=0.1)
+    with link:
+        assert link.rcvbuf_bytes >= 1 << 20
+        vehicle, hostile = FakeVehicle(port), FakeVehicle(port, sysid=7)
+        try:
+            vehicle.send(heartbeat())
+            assert link.wait_heartbeat(timeout_s=2) == 7
+            assert link.vehicle_address == vehicle.address
+            vehicle.send(frame("HOME_POSITION", latitude=473977420, longitude=85455940, altitude=488000))
+            vehicle.send(position(1000, 1.0))
+            assert link.wait_state(timeout_s=2).position_local_ned_m[0] == pytest.approx(1.0)
+
+            # A foreign address: dropped unparsed, whatever it sends, and it hears nothing from us.
+            junk = hostile_datagrams(7)
+            for data in junk * 20:
+                hostile.send(data)
+            vehicle.send(position(1100, 2.0))
+            wait_for(lambda: link.stats.foreign_address == len(junk) * 20, 2, "foreign datagrams counted")
+            wait_for(lambda: link.state().position_local_ned_m[0] == pytest.approx(2.0), 2, "the real position")
+            assert not link.armed and link.stats.bad_data == 0 and link.stats.foreign_system == 0
+            time.sleep(0.25)  # >= 2 of our heartbeats
+            assert vehicle.received >= 2 and hostile.received == 0
+
+            # From the vehicle's own address: a truncated frame, then a whole one in the next
+            # datagram (one shared stream buffer would glue them and lose the heartbeat).
+            vehicle.send(heartbeat()[:9])
+            vehicle.send(heartbeat(custom_mode=PX4_OFFBOARD))
+            wait_for(lambda: link.in_offboard, 2, "the heartbeat after a truncated datagram")
+            assert link.stats.bad_data == 1 and "incomplete frame" in link.stats.bad_data_reason
+            vehicle.send(b"\xfd\xff" + b"\x55" * 20 + position(1200, 3.0))  # garbage, then frames
+            wait_for(lambda: link.state().position_local_ned_m[0] == pytest.approx(3.0), 2, "after garbage")
+            assert link.stats.bad_data >= 2
+
+            # Another system id through the vehicle's link: counted, not believed.
+            vehicle.send(heartbeat(sysid=8, armed=True) + position(1300, 50.0, sysid=8))
+            wait_for(lambda: link.stats.foreign_system == 3, 2, "foreign system counted")
+            assert link.stats.by_type["FOREIGN_HEARTBEAT"] == 1
+            assert not link.armed and link.state().position_local_ned_m[0] == pytest.approx(3.0)
+
+            # A refusal addressed to another GCS, before the real ACK: ignored, the command works.
+            vehicle.answer = [frame("COMMAND_ACK", command=mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+                                    result=mavlink.MAV_RESULT_DENIED, target_system=99, target_component=1),
+                              frame("COMMAND_ACK", command=mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+                                    result=mavlink.MAV_RESULT_DENIED, target_system=245, target_component=42)]
+            link.arm(timeout_s=1.0, retries=0)
+            assert link.stats.foreign_ack == 2
+            assert [c.command for c in vehicle.commands].count(mavlink.MAV_CMD_COMPONENT_ARM_DISARM) == 1
+            assert link.stats.dropped_counts() == {
+                "mavlink_bad_data": link.stats.bad_data,
+                "mavlink_foreign_address": len(junk) * 20,
+                "mavlink_foreign_system": 3,
+                "mavlink_foreign_ack": 2,
+            }
+        finally:
+            vehicle.close()
+            hostile.close()
+
+
+def test_a_silent_vehicle_may_come_back_from_a_new_address():
+    port = free_port_base(1)
+    with VehicleLink(f"udpin:127.0.0.1:{port}", system_id=7, heartbeat_period_s=0) as link:
+        link.relock_after_s = 0.3
+        first, second = FakeVehicle(port), FakeVehicle(port)
+        try:
+            first.send(heartbeat())
+            link.wait_heartbeat(timeout_s=2)
+            second.send(heartbeat(custom_mode=PX4_OFFBOARD))  # the vehicle is alive: not it
+            wait_for(lambda: link.stats.foreign_address == 1, 2, "counted")
+            time.sleep(0.4)
+            second.send(position(10, 1.0) + heartbeat(sysid=8))  # no heartbeat of system 7: not it
+            wait_for(lambda: link.stats.foreign_address == 2, 2, "counted")
+            assert link.vehicle_address == first.address
+            second.send(heartbeat(custom_mode=PX4_OFFBOARD))
+            wait_for(lambda: link.vehicle_address == second.address, 2, "the new address")
+            assert link.in_offboard
+            first.send(heartbeat())
+            wait_for(lambda: link.stats.foreign_address == 3, 2, "the old address is foreign now")
+        finally:
+            first.close()
+            second.close()
+
+
 @pytest.mark.slow
-def test_malformed_datagrams_are_counted_not_fatal(plant):
+def test_foreign_sender_beside_the_plant_is_dropped_and_the_vehicle_keeps_flowing(plant):
     agent_base, _ = plant
     with link_for(plant, 4) as link:
         link.wait_state(timeout_s=10)
+        assert link.vehicle_address is not None and link.vehicle_address[1] == plant[1] + 3
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        junk = hostile_datagrams(4)
         try:
-            for junk in (b"\xfd\x09garbage-that-is-not-mavlink", b"\xfe\x05\x00\x00\x00\x00" + b"\x00" * 9, b"\x00" * 40):
-                sock.sendto(junk, ("127.0.0.1", agent_base + 3))
+            before = link.state().updates
+            deadline = time.monotonic() + 1.0
+            sent = 0
+            while time.monotonic() < deadline:
+                for data in junk:
+                    sock.sendto(data, ("127.0.0.1", agent_base + 3))
+                    sent += 1
+                time.sleep(0.002)
+            wait_for(lambda: link.stats.foreign_address == sent, 5, "every foreign datagram counted")
+            assert link.state().updates > before + 10  # the vehicle's state kept flowing
+            link.arm()  # commands still work (the foreign DENIED was for target 99, from elsewhere)
+            wait_for(lambda: link.armed, 5, "armed")
+            link.disarm()
+            wait_for(lambda: not link.armed, 5, "disarmed")
+            assert link.stats.bad_data == 0 and link.stats.foreign_system == 0
+            assert link.stats.dropped_counts() == {"mavlink_foreign_address": sent}
+            assert link.state().position_local_ned_m[0] != 999.0
         finally:
             sock.close()
-        wait_for(lambda: link.stats.bad_data > 0, 5, "bad data counted")
-        before = link.state().updates
-        wait_for(lambda: link.state().updates > before + 5, 5, "states still flowing")
+
+
+@pytest.mark.slow
+def test_udpin_without_out_answers_only_the_vehicle(plant):
+    # No out=: replies go where the vehicle sends from (PX4: its own port), nowhere else.
+    agent_base, _ = plant
+    with VehicleLink(default_connection(5, agent_base), system_id=5) as link:
+        link.wait_state(timeout_s=10)
+        link.arm()
+        wait_for(lambda: link.armed, 5, "armed without out=")
+        link.disarm()
+        assert link._conn.clients == {link.vehicle_address}
+
+
+def test_monitor_line_shows_each_agents_dropped_total():
+    from ground_station.monitor import build_snapshot, summary_line
+    from swarm.messages import AgentStatus
+
+    now = 10**18
+    statuses = {
+        1: (AgentStatus(agent_id=1, stamp_ns=now, state="running",
+                        dropped={"mavlink_foreign_address": 40, "AgentState": 2}), now),
+        2: (AgentStatus(agent_id=2, stamp_ns=now, state="running"), now),
+    }
+    snap = build_snapshot(fleet="f", now_ns=now, statuses=statuses, alive={1, 2, 3})
+    line = summary_line(snap)
+    assert line.startswith("t - | agents: 1 -, 2 running | max |e|")
+    assert line.endswith(" | dropped 1:42 2:0 3:-")
 
 
 def test_absent_vehicle_and_a_taken_port_are_clear_errors():
