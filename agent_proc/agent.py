@@ -8,11 +8,22 @@ except the short vehicle commands (arm, mode), which happen outside the running 
 Own state: published as soon as the vehicle reports it (from the MAVLink reader thread), so a
 neighbour's copy is at most one telemetry period old and already carries the velocity of this
 agent's latest command; a tick that finds no new state since the previous tick publishes the
-latest one again, so there is at least one state per tick.
+latest one again, so there is at least one state per tick. The state is what neighbours fly
+the formation law on, so it is published only while this agent controls its vehicle: never in
+"error", nor while it recovers from one, nor while "running" with a vehicle that does not say
+OFFBOARD (or whose heartbeat is lost). Its neighbours then find its last state stale
+(neighbour_timeout_s) and hold, instead of flying on a vehicle nobody steers.
+
+Recovery: a vehicle failure during a mission (it left OFFBOARD, e.g. a failsafe to HOLD after
+a stall of this process; or its heartbeat stopped) puts the agent in "error" and it remembers
+the mission t0. Once the vehicle's heartbeat is fresh again it re-runs takeoff -> start(t0)
+itself (at most once per RECOVER_PERIOD_S) and is back in "running" with the same t0; a stop
+or land command ends that.
 
 Per tick, in this order (the command goes out as early as possible):
     latest own state -> [flying] compute + send the setpoint -> [running] publish ControlReport
-    -> apply a new configuration -> handle fleet commands -> status (on transitions and at 2 Hz)
+    -> apply a new configuration -> handle fleet commands -> [error] recover
+    -> status (on transitions and at 2 Hz)
 """
 
 from __future__ import annotations
@@ -52,6 +63,8 @@ READY_CLIMB_TOL_M_S = 0.4
 MODE_GRACE_S = 2.5  # heartbeats come at 1 Hz: the mode we asked for may show up that late
 LINK_LOST_S = 3.0
 STATUS_PERIOD_S = 0.5
+RECOVER_PERIOD_S = 3.0  # at most one automatic takeoff -> start(t0) attempt per period
+HEARTBEAT_FRESH_S = 1.5  # heartbeats come at 1 Hz: younger than this = the link is back
 
 
 @dataclass(frozen=True)
@@ -116,6 +129,8 @@ class Agent:
         self._last_data_age_s = 0.0
         self._stale: list[int] = []
         self._prev_control_ns: int | None = None
+        self._recover_t0_ns: int | None = None  # the mission t0 to go back to after a failure
+        self._recover_tried_ns: int | None = None
 
         f, me = self.fleet, self.me
         self.state_pub = transport.StatePublisher(session, keys.agent_state(f, me))
@@ -179,15 +194,27 @@ class Agent:
             self._phase_since_ns = self.clock.now_ns()
             self._publish_status()  # every transition, at once
 
-    def reported_state(self) -> str:
+    def reported_state(self) -> Phase:
         if self.phase == "running":
             out = self._last_out
             if self.commanded_hold or (out is not None and out.holding):
                 return "holding"
         return self.phase
 
+    def controls_vehicle(self) -> bool:
+        """May neighbours use this agent's state? Not in error, not while recovering from
+        one, and while running only with a vehicle that says OFFBOARD and whose heartbeat is
+        not lost (read from the MAVLink reader thread too: plain attribute reads)."""
+        phase = self.phase
+        if phase == "error" or self._recover_t0_ns is not None:
+            return False
+        if phase != "running":
+            return True
+        return self.link.in_offboard and self.link.heartbeat_age_s() <= LINK_LOST_S
+
     def _publish_own(self, vs: VehicleState) -> AgentState:
-        """Stamp, number and publish the vehicle's state (reader thread or tick)."""
+        """Stamp and number the vehicle's state; publish it if controls_vehicle() (reader
+        thread or tick)."""
         local = list(vs.position_local_ned_m)
         if not all(math.isfinite(x) for x in local):
             local = []
@@ -204,7 +231,8 @@ class Agent:
                 yaw_rad=vs.yaw_rad,
                 position_local_ned_m=local,
             )
-            self.state_pub.put(own)
+            if self.controls_vehicle():
+                self.state_pub.put(own)
             self._own = own
             self._own_published = True
         return own
@@ -276,6 +304,8 @@ class Agent:
         self._apply_pending_config()
         for cmd in self.commands.drain():
             self._on_command(cmd)
+        if self.phase == "error":
+            self._maybe_recover()
         if self.phase == "landing" and not self.link.armed:
             self._set_phase("landed")
         self._publish_status()
@@ -306,6 +336,9 @@ class Agent:
             if self.phase == "ready" and self.pending_t0_ns is not None and now >= self.pending_t0_ns:
                 self.t0_ns, self.pending_t0_ns = self.pending_t0_ns, None
                 self._last_out = None
+                if self._recover_t0_ns is not None:
+                    _log.info("back in the mission (t0 %d) after: %s", self.t0_ns, self.last_error)
+                self._recover_t0_ns = None
                 self._set_phase("running")
             return
         self._control_tick(cfg, own, deadline_missed)
@@ -380,9 +413,43 @@ class Agent:
             raise VehicleError(f"vehicle {self.me} left OFFBOARD (now {self.link.mode_name})")
 
     def _vehicle_failed(self, reason: str) -> None:
+        # Remember the mission to go back to (running, starting, or already recovering).
+        if self.phase == "running" and self.t0_ns is not None:
+            self._recover_t0_ns = self.t0_ns
+        elif self.pending_t0_ns is not None:
+            self._recover_t0_ns = self.pending_t0_ns
+        self.t0_ns = self.pending_t0_ns = None
         self._offboard_since_ns = None
+        self._last_out = None
+        self._prev_control_ns = None
         self.commanded_hold = False
         self._set_phase("error", reason)
+
+    def _maybe_recover(self) -> None:
+        """In error during a mission: takeoff -> start(the same t0) again, once the vehicle's
+        heartbeat is fresh, at most once per RECOVER_PERIOD_S."""
+        t0 = self._recover_t0_ns
+        if t0 is None or self.config is None:
+            return
+        now = self.clock.now_ns()
+        tried = self._recover_tried_ns
+        if tried is not None and now - tried < RECOVER_PERIOD_S * NS_PER_S:
+            return
+        age = self.link.heartbeat_age_s()
+        if age > HEARTBEAT_FRESH_S:
+            return
+        self._recover_tried_ns = now
+        why = self.last_error
+        _log.warning("vehicle heartbeat fresh (%.1f s): back into the mission (takeoff, start t0 %d)"
+                     " after: %s", age, t0, why)
+        try:
+            self._begin_takeoff()
+        except VehicleError as exc:
+            self.last_error = f"recovery failed: {exc} (after: {why})"
+            _log.error("%s", self.last_error)
+            self._publish_status(force=True)
+            return
+        self.pending_t0_ns = t0
 
     # --- fleet commands ------------------------------------------------------------------------
 
@@ -418,7 +485,12 @@ class Agent:
         return ""
 
     def _cmd_takeoff(self, cmd: FleetCommand) -> str:
-        return self._begin_takeoff()
+        note = self._begin_takeoff()
+        if self._recover_t0_ns is not None and self.pending_t0_ns is None:
+            # In error during a mission a takeoff is the recovery: it goes on to start(t0).
+            self.pending_t0_ns = self._recover_t0_ns
+            note = note or f"back into the mission (t0 {self._recover_t0_ns})"
+        return note
 
     def _cmd_start(self, cmd: FleetCommand) -> str:
         assert cmd.t0_ns is not None
@@ -463,6 +535,7 @@ class Agent:
 
     def _leave_mission(self) -> None:
         self.commanded_hold = False
+        self._recover_t0_ns = None
         self.pending_t0_ns = None
         self.t0_ns = None
         self._offboard_since_ns = None
@@ -478,18 +551,23 @@ class Agent:
             return
         self._last_status_ns = now
         self._reported_state = state
-        dropped = self.counter.counts
-        if self.link.stats.bad_data:
-            dropped["mavlink_bad_data"] = self.link.stats.bad_data
+        dropped = dict(self.counter.counts)
+        dropped.update(self.link.stats.dropped_counts())
+        injected = sum(cache.injected_drops for cache in self._caches.values())
+        if injected:
+            dropped["injected_drop"] = injected  # --fault-drop: the experiment's own losses
         in_mission = self.phase == "running"
+        t0 = self.t0_ns if in_mission else self.pending_t0_ns
+        if t0 is None:
+            t0 = self._recover_t0_ns  # in error: the mission it goes back to
         self.status_pub.put(
             AgentStatus(
                 agent_id=self.me,
                 stamp_ns=now,
-                state=state,  # type: ignore[arg-type]
+                state=state,
                 last_error=self.last_error or (self._last_out.hold_reason if state == "holding" and self._last_out else ""),
                 config_id=self.config.config_id if self.config is not None else None,
-                mission_t0_ns=self.t0_ns if in_mission else self.pending_t0_ns,
+                mission_t0_ns=t0,
                 stale_neighbours=self._stale if in_mission else [],
                 loop_rate_hz=self._loop_rate_hz(now),
                 data_age_s=self._last_data_age_s if in_mission else 0.0,

@@ -10,19 +10,25 @@
                                                                                                |
                                          running <--- resume / neighbours fresh again --- holding
                                             |  ---- hold / a neighbour stale or not alive --->  |
-       stop (vehicle HOLD mode): arming/taking_off/ready/running/holding -> stopped
+       stop (vehicle HOLD mode): arming/taking_off/ready/running/holding/error -> stopped
        land (vehicle LAND mode): any flying state -> landing -> landed (disarmed)
-       a vehicle failure after the command was acked -> error (takeoff or land again from there)
+       a vehicle failure after the command was acked -> error (takeoff, stop or land from there)
+       error during a mission (e.g. the vehicle failed safe to HOLD): once the vehicle's
+           heartbeat is fresh the agent re-runs takeoff -> start(the same t0) by itself
+           (at most once per RECOVER_PERIOD_S, see agent.py) -> running
 
 A `start` before the vehicle is ready is accepted from configured/stopped/landed (the agent
 takes off first) and from arming/taking_off (it starts once ready); its t0 may be in the past
 (a restarted agent rejoining a running mission: t = now - t0). `holding` is `running` with a
 hold in force (commanded, or a stale/lost neighbour); the loop keeps running in both.
+
+Phase is the wire's LifecycleState (swarm.messages), one list for both: the agent never
+enters "holding" itself (it is only reported, see Agent.reported_state).
 """
 
 from __future__ import annotations
 
-from typing import Literal
+from swarm.messages import LifecycleState
 
 __all__ = [
     "Phase",
@@ -31,20 +37,7 @@ __all__ = [
     "refusal",
 ]
 
-Phase = Literal[
-    "starting",
-    "connecting",
-    "waiting_config",
-    "configured",
-    "arming",
-    "taking_off",
-    "ready",
-    "running",
-    "stopped",
-    "landing",
-    "landed",
-    "error",
-]
+Phase = LifecycleState
 
 # Phases in which the agent streams setpoints (the vehicle is, or is about to be, in OFFBOARD).
 OFFBOARD_PHASES = frozenset({"arming", "taking_off", "ready", "running"})
@@ -91,7 +84,7 @@ def refusal(
             return f"resume: not running {here}"
         return ""
     if kind == "stop":
-        if phase in ("arming", "taking_off", "ready", "running", "stopped"):
+        if phase in ("arming", "taking_off", "ready", "running", "stopped", "error"):
             return ""
         return f"stop: not flying {here}"
     if kind == "land":

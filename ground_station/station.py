@@ -6,9 +6,12 @@ design publisher. Every blocking call takes a timeout and returns a per-agent re
 (results.UploadReport / results.CommandReport); nothing here raises on a refusal except the
 `require_*` helpers, which turn a bad table into the matching GroundError.
 
-`Rejoiner` watches for agents that come back (a new liveliness token after a crash) and brings
-them into the mission without operator action: upload its configuration again, take it off,
-wait until it is ready, start it with the mission's t0 (and hold it if the fleet is holding).
+`Rejoiner` watches for agents that come back (a new liveliness token after a crash or a hang
+past the lease) or that report "error" mid-mission (their vehicle failed safe), and brings them
+into the mission without operator action: upload its configuration again if it lacks it, take
+it off, wait until it is ready, start it with the mission's t0 (and hold it if the fleet is
+holding). An agent that is back with the mission already running (same t0 and configuration)
+is left alone.
 
 Threads: Zenoh callbacks only append to queues (transport.Inbox / LatestCache ring channels);
 everything is polled from the caller's thread. Uploads to several agents run in a small thread
@@ -58,7 +61,9 @@ __all__ = [
 DEFAULT_TIMEOUT_S = 2.0
 DEFAULT_RETRIES = 2
 AIRBORNE_STATES = frozenset({"ready", "running", "holding"})
-_NO_AGENT_BACKOFF_S = 0.2
+IN_MISSION_STATES = frozenset({"running", "holding"})
+# Backoff between uploads that found no queryable (a new peer is still discovering the agent).
+_NO_AGENT_BACKOFF_S = (0.05, 0.5)  # first, most
 
 
 def _int_ids(idents: Iterable[str]) -> set[int]:
@@ -220,20 +225,38 @@ class GroundStation:
         return UploadReport(results=tuple(sorted(results, key=lambda r: r.agent_id)))
 
     def _upload_one(self, cfg: AgentConfig, timeout_s: float, retries: int) -> UploadResult:
+        """Up to retries + 1 tries that got an answer or timed out. "Nothing serves the key"
+        (NoAgentError, at once) is not such a try: a session that just joined may see an
+        agent's token before its queryable, so it backs off and asks again until timeout_s
+        has passed since the first try, then reports the agent missing."""
         result, reason = "error", ""
-        for attempt in range(1, retries + 2):
+        first = time.monotonic()
+        backoff, most = _NO_AGENT_BACKOFF_S
+        attempt = tries = 0
+        while tries <= retries:
+            attempt += 1
             if self.stop_event.is_set():
                 return UploadResult(cfg.agent_id, "error", "interrupted", attempts=attempt)
             started = time.perf_counter()
             try:
                 ack = transport.upload_config(self.session, self.fleet, cfg, timeout_s)
             except NoAgentError as exc:
-                result, reason = "missing", str(exc)
-                self.stop_event.wait(_NO_AGENT_BACKOFF_S)  # it may be declaring its queryable
+                left = first + timeout_s - time.monotonic()
+                if left <= 0:
+                    waited = time.monotonic() - first
+                    return UploadResult(
+                        cfg.agent_id, "missing",
+                        f"{exc}: still nothing after {attempt} tries over {waited:.1f} s",
+                        None, attempt,
+                    )
+                self.stop_event.wait(min(backoff, left))
+                backoff = min(2 * backoff, most)
                 continue
             except TransportError as exc:
+                tries += 1
                 result, reason = "timeout", str(exc)
                 continue
+            tries += 1
             rtt_ms = (time.perf_counter() - started) * 1e3
             if not ack.ok:
                 return UploadResult(
@@ -247,7 +270,7 @@ class GroundStation:
                 )
                 continue
             return UploadResult(cfg.agent_id, "acked", "", rtt_ms, attempt, ack.config_id)
-        return UploadResult(cfg.agent_id, result, reason, None, retries + 1)
+        return UploadResult(cfg.agent_id, result, reason, None, attempt)
 
     def require_uploaded(self, report: UploadReport) -> UploadReport:
         if not report.ok:
@@ -368,22 +391,38 @@ class GroundStation:
 
 # --- rejoin ----------------------------------------------------------------------------------
 
+COMEBACK_SETTLE_S = 1.5  # after a new token: a resumed agent may say "running" a tick or two
+ERROR_GRACE_S = 2.0  # an agent in error that knows the mission first gets to recover itself
+STATUS_FRESH_S = 2.0  # statuses come at 2 Hz
+RETRY_AFTER_S = 3.0
+
 
 @dataclass
 class RejoinTask:
     agent_id: int
-    phase: str = "upload"  # upload -> wait_ready -> done | failed
+    phase: str = "upload"  # [settle ->] upload -> wait_ready -> done | failed
     since_ns: int = 0
     deadline: float = 0.0
     started: float = field(default_factory=time.monotonic)
+    why: str = ""  # comeback | waiting_config | error
 
 
 class Rejoiner:
-    """Brings back agents that restart during a mission (on by default; --no-rejoin).
+    """Brings back agents that restart, resume or fail during a mission (on by default;
+    --no-rejoin).
 
     Stage of the mission decides how far a returning agent is taken: "configured" (upload
     only), "airborne" (upload + takeoff), "started" (upload + takeoff + start with the
     mission t0, then hold if the rest of the fleet is holding).
+
+    Triggers: a new liveliness token (the agent's status is awaited up to settle_s, unless it
+    asks for a configuration: one that is already running the mission with the same t0 and
+    configuration is left alone); a
+    scenario agent that still waits for a configuration well after its ack; and, once the
+    mission has started, a scenario agent alive and in "error" (its vehicle failed safe). An
+    agent in error that reports the mission's t0 and configuration recovers by itself (see
+    agent_proc.agent), so it gets error_grace_s first. The upload is skipped when the agent
+    already has the mission's configuration.
     """
 
     def __init__(
@@ -394,12 +433,16 @@ class Rejoiner:
         enabled: bool = True,
         ready_timeout_s: float = 60.0,
         log: Callable[[str], None] = lambda _line: None,
+        settle_s: float = COMEBACK_SETTLE_S,
+        error_grace_s: float = ERROR_GRACE_S,
     ) -> None:
         self.station = station
         self.configs = dict(configs)
         self.enabled = enabled
         self.ready_timeout_s = ready_timeout_s
         self.log = log
+        self.settle_s = settle_s
+        self.error_grace_s = error_grace_s
         self.stage = "none"
         self.t0_ns: int | None = None
         self.tasks: dict[int, RejoinTask] = {}
@@ -408,6 +451,7 @@ class Rejoiner:
         self.events: list[str] = []  # the last 50, oldest first
         self._fresh: list[str] = []
         self._retry_after: dict[int, float] = {}
+        self._error_since: dict[int, float] = {}  # monotonic, first "error" status of a streak
 
     def note_uploaded(self, report: UploadReport) -> None:
         now = self.station.clock.now_ns()
@@ -426,9 +470,21 @@ class Rejoiner:
         out, self._fresh = self._fresh, []
         return out
 
+    def in_mission(self, status: AgentStatus) -> bool:
+        """Is the agent flying this mission now (same t0, same configuration)?"""
+        cfg = self.configs.get(status.agent_id)
+        return (
+            self.stage == "started"
+            and self.t0_ns is not None
+            and cfg is not None
+            and status.state in IN_MISSION_STATES
+            and status.mission_t0_ns == self.t0_ns
+            and status.config_id == cfg.config_id
+        )
+
     def step(self) -> None:
         """One non-blocking pass (uploads and command acks take milliseconds)."""
-        joined = []
+        joined: dict[int, int] = {}
         for ident, is_alive, event_ns in self.station.agents.events():
             try:
                 aid = int(ident)
@@ -439,18 +495,23 @@ class Rejoiner:
             if is_alive:
                 # Tokens seen before our upload are the initial fleet, not a comeback.
                 if event_ns > self.acked_ns.get(aid, event_ns):
-                    joined.append(aid)
+                    joined[aid] = event_ns
             else:
                 self._say(f"agent {aid} lost (liveliness)")
                 self.tasks.pop(aid, None)
+                joined.pop(aid, None)
+                self._error_since.pop(aid, None)
         if not self.enabled or self.stage == "none":
             return
         statuses = self.station.statuses()
         now_ns = self.station.clock.now_ns()
-        for aid in joined:
+        for aid, event_ns in joined.items():
             if aid not in self.tasks:
-                self._say(f"agent {aid} is back: re-uploading its configuration")
-                self.tasks[aid] = RejoinTask(aid)
+                self._say(f"agent {aid} is back (liveliness): checking its status")
+                self.tasks[aid] = RejoinTask(
+                    aid, "settle", since_ns=event_ns, deadline=time.monotonic() + self.settle_s,
+                    why="comeback",
+                )
         # Fallback to liveliness: a scenario agent that still waits for a configuration well
         # after its ack (a restart whose token change we did not see).
         for aid, (status, _recv) in statuses.items():
@@ -462,41 +523,109 @@ class Rejoiner:
                 and time.monotonic() >= self._retry_after.get(aid, 0.0)
             ):
                 self._say(f"agent {aid} waits for a configuration: re-uploading it")
-                self.tasks[aid] = RejoinTask(aid)
+                self.tasks[aid] = RejoinTask(aid, why="waiting_config")
+        self._errors_mid_mission(statuses)
         for aid in list(self.tasks):
             self._advance(self.tasks[aid], statuses)
+
+    def _errors_mid_mission(self, statuses: dict[int, tuple[AgentStatus, int]]) -> None:
+        """Scenario agents alive and in "error" once the mission has started."""
+        if self.stage != "started" or self.t0_ns is None:
+            return
+        alive: set[int] | None = None
+        wall_ns = time.time_ns()  # receive times are wall-clock (transport.LatestCache)
+        for aid, (status, recv_ns) in statuses.items():
+            if aid not in self.configs:
+                continue
+            if status.state != "error":
+                self._error_since.pop(aid, None)
+                continue
+            if aid in self.tasks or wall_ns - recv_ns > STATUS_FRESH_S * NS_PER_S:
+                continue
+            now = time.monotonic()
+            since = self._error_since.setdefault(aid, now)
+            if now < self._retry_after.get(aid, 0.0):
+                continue
+            knows = (
+                status.mission_t0_ns == self.t0_ns
+                and status.config_id == self.configs[aid].config_id
+            )
+            if knows and now - since < self.error_grace_s:
+                continue  # it goes back into the mission by itself
+            if alive is None:
+                alive = self.station.alive_agents()
+            if aid not in alive:
+                continue  # a comeback will be seen by liveliness
+            self._say(
+                f"agent {aid} in error mid-mission ({status.last_error or 'no reason given'}):"
+                " bringing it back"
+            )
+            self.tasks[aid] = RejoinTask(aid, since_ns=status.stamp_ns, why="error")
 
     def _fail(self, task: RejoinTask, why: str) -> None:
         task.phase = "failed"
         self._say(f"rejoin of agent {task.agent_id} failed: {why}")
-        self._retry_after[task.agent_id] = time.monotonic() + 3.0
+        self._retry_after[task.agent_id] = time.monotonic() + RETRY_AFTER_S
         self.tasks.pop(task.agent_id, None)
+
+    def _back_by_itself(self, task: RejoinTask, status: AgentStatus) -> None:
+        elapsed = time.monotonic() - task.started
+        self._finish(
+            task,
+            f"agent {task.agent_id} rejoined the mission (same t0): already {status.state}"
+            f" after {elapsed:.1f} s",
+        )
 
     def _advance(self, task: RejoinTask, statuses: dict[int, tuple[AgentStatus, int]]) -> None:
         st = self.station
         aid = task.agent_id
-        if task.phase == "upload":
-            report = st.upload({aid: self.configs[aid]})
-            row = report.results[0]
-            if not row.ok:
-                self._fail(task, row.sentence())
+        cfg = self.configs[aid]
+        entry = statuses.get(aid)
+        status = entry[0] if entry is not None else None
+        if status is not None and status.stamp_ns < task.since_ns:
+            status = None  # from before the comeback / the failure: says nothing now
+        if task.phase == "settle":
+            # A new process asks for its configuration at once; any other state may be a
+            # resumed agent's last tick before it notices its vehicle: let it settle.
+            fresh_start = status is not None and status.state == "waiting_config"
+            if time.monotonic() < task.deadline and not fresh_start:
                 return
-            self.note_uploaded(report)
+            if status is not None and self.in_mission(status):
+                self._back_by_itself(task, status)
+                return
+            task.phase = "upload"
+        if task.phase == "upload":
+            note = "it has the configuration"
+            if status is None or status.config_id != cfg.config_id:
+                report = st.upload({aid: cfg})
+                row = report.results[0]
+                if not row.ok:
+                    self._fail(task, row.sentence())
+                    return
+                self.note_uploaded(report)
+                note = f"{row.round_trip_ms:.1f} ms"
             if self.stage == "configured":
-                self._finish(task, f"agent {aid} reconfigured ({row.round_trip_ms:.1f} ms)")
+                self._finish(task, f"agent {aid} reconfigured ({note})")
+                return
+            if status is not None and status.state in IN_MISSION_STATES:
+                self._start(task, statuses)  # flying already: a takeoff would be refused
                 return
             takeoff = st.command("takeoff", [aid])
             if not takeoff.ok:
+                latest = st.statuses().get(aid)
+                if latest is not None and self.in_mission(latest[0]):
+                    self._back_by_itself(task, latest[0])  # it recovered meanwhile
+                    return
                 self._fail(task, takeoff.reason())
                 return
             task.phase = "wait_ready"
-            task.since_ns = takeoff.issued_ns
+            # Statuses stamped after the agent's ack show what the takeoff did.
+            acked = [r.stamp_ns for r in takeoff.results if r.stamp_ns]
+            task.since_ns = max([takeoff.issued_ns, *acked])
             task.deadline = time.monotonic() + self.ready_timeout_s
             return
         if task.phase == "wait_ready":
-            entry = statuses.get(aid)
-            status = entry[0] if entry is not None else None
-            if status is not None and status.stamp_ns >= task.since_ns:
+            if status is not None:
                 if status.state == "error":
                     self._fail(task, f"agent {aid} error: {status.last_error}")
                     return
@@ -504,7 +633,7 @@ class Rejoiner:
                     self._start(task, statuses)
                     return
             if time.monotonic() > task.deadline:
-                state = status.state if status is not None else "no status"
+                state = entry[0].state if entry is not None else "no status"
                 self._fail(task, f"not ready after {self.ready_timeout_s:g} s ({state})")
 
     def _start(self, task: RejoinTask, statuses: dict[int, tuple[AgentStatus, int]]) -> None:
@@ -530,6 +659,7 @@ class Rejoiner:
         task.phase = "done"
         self.rejoined[task.agent_id] = self.rejoined.get(task.agent_id, 0) + 1
         self.tasks.pop(task.agent_id, None)
+        self._error_since.pop(task.agent_id, None)
         self._say(text)
 
     def busy(self) -> set[int]:

@@ -68,3 +68,184 @@ def test_cli_defaults_follow_px4_ports():
     assert custom.mavlink == "udpout:1.2.3.4:5" and custom.mavlink_out is None
     with pytest.raises(SwarmError, match="agent ids start at 1"):
         options_from_args(build_parser().parse_args(["--fleet", "f", "--id", "0"]))
+
+
+def test_stop_is_accepted_in_error_and_phase_is_the_wire_state():
+    from typing import get_args
+
+    from swarm.messages import LIFECYCLE_STATES
+
+    assert ok("stop", "error") and ok("land", "error") and ok("takeoff", "error")
+    assert not ok("hold", "error") and not ok("resume", "error")
+    from agent_proc.lifecycle import Phase
+
+    assert get_args(Phase) == LIFECYCLE_STATES  # one list: the agent's phases are the wire's
+
+
+# --- the agent's own recovery from a vehicle failure, on a fake vehicle and a manual clock ------
+
+
+class FakeLink:
+    """What Agent uses of VehicleLink: a vehicle at mission altitude whose mode, arming and
+    heartbeat the test sets (the real failsafe is in test_faults.py)."""
+
+    def __init__(self, clock) -> None:
+        from swarm.mavlink_bridge import LinkStats
+
+        self.clock = clock
+        self.on_state = None
+        self.stats = LinkStats()
+        self.armed = True
+        self.mode_name = "OFFBOARD"
+        self.beat_ns = clock.now_ns()
+        self.arms = 0
+        self.fail_arm = False
+        self.sent = 0
+
+    @property
+    def in_offboard(self) -> bool:
+        return self.mode_name == "OFFBOARD"
+
+    def heartbeat_age_s(self) -> float:
+        return (self.clock.now_ns() - self.beat_ns) / 1e9
+
+    def beat(self) -> None:
+        self.beat_ns = self.clock.now_ns()
+
+    def state(self):
+        from swarm.mavlink_bridge import VehicleState
+
+        now = self.clock.now_ns()
+        return VehicleState(
+            system_id=1, stamp_ns=now, received_ns=now, time_boot_ms=0,
+            position_local_ned_m=(0.0, 0.0, -10.0), velocity_ned_m_s=(0.0, 0.0, 0.0),
+            lat_deg=52.0, lon_deg=6.0, alt_m=10.0, relative_alt_m=10.0, yaw_rad=0.0,
+            geodetic_source="local+origin", updates=1,
+        )
+
+    def send_velocity_body(self, _v) -> None:
+        self.sent += 1
+
+    def arm(self, **_kw) -> None:
+        from swarm.errors import VehicleError
+
+        self.arms += 1
+        if self.fail_arm:
+            raise VehicleError("vehicle 1: arm not acknowledged")
+        self.armed = True
+
+    def set_mode_offboard(self, **_kw) -> None:
+        self.mode_name = "OFFBOARD"
+
+    def hold(self, **_kw) -> None:
+        self.mode_name = "AUTO.LOITER"
+
+    def land(self, **_kw) -> None:
+        self.mode_name = "AUTO.LAND"
+
+
+def test_agent_back_into_the_mission_after_a_vehicle_failure(fleet: str) -> None:
+    """error -> (heartbeat fresh) takeoff -> start(same t0) -> running, at most once per 3 s;
+    no AgentState while in error or recovering; stop ends it."""
+    import time
+    import uuid
+    from pathlib import Path
+
+    from harness import plan_configs
+
+    from agent_proc.agent import RECOVER_PERIOD_S, Agent, AgentOptions
+    from swarm import transport
+    from swarm.clock import ManualClock
+    from swarm.messages import FleetCommand, encode
+
+    square = Path(__file__).resolve().parents[1] / "scenarios" / "paper_square.toml"
+    cfg = plan_configs(square, fleet)[1]
+    clock = ManualClock(time.time_ns())
+    link = FakeLink(clock)
+    with transport.open_session() as session:
+        agent = Agent(AgentOptions(fleet=fleet, agent_id=1, mavlink="fake"), session, link, clock=clock)
+        published: list[int] = []  # stamps of the AgentStates put on the wire
+        put = agent.state_pub.put
+        agent.state_pub.put = lambda st: (published.append(st.stamp_ns), put(st))[1]
+        phases: list[str] = []
+        entered: dict[str, int] = {}  # phase -> when the latest entry into it was seen
+
+        def run(seconds: float, beat: bool = True) -> None:
+            for _ in range(round(seconds / 0.02)):
+                clock.advance_ns(20_000_000)
+                if beat:
+                    link.beat()
+                agent.tick()
+                if not phases or phases[-1] != agent.phase:
+                    phases.append(agent.phase)
+                    entered[agent.phase] = clock.now_ns()
+
+        def command(kind: str, t0_ns: int | None = None) -> None:
+            agent._on_command(FleetCommand(cmd_id=f"{kind}-{uuid.uuid4().hex[:6]}", kind=kind,
+                                           issued_ns=clock.now_ns(), t0_ns=t0_ns, targets=[1]))
+
+        try:
+            assert agent._on_config(encode(cfg)).ok
+            run(0.1)
+            command("takeoff")
+            run(1.5)
+            assert agent.phase == "ready", phases
+            t0 = clock.now_ns()
+            command("start", t0_ns=t0)
+            run(3.0)  # past MODE_GRACE_S since the switch to OFFBOARD
+            assert agent.phase == "running" and agent.t0_ns == t0
+            assert published and published[-1] > clock.now_ns() - 100_000_000
+
+            # 1. The heartbeat stops (3 s: link lost): error; no recovery while it is stale.
+            run(3.5, beat=False)
+            assert agent.phase == "error" and "no heartbeat" in agent.last_error, phases
+            failed_ns, arms = entered["error"], link.arms
+            run(2.0, beat=False)
+            assert agent.phase == "error" and link.arms == arms
+            assert agent.reported_state() == "error"
+            # Back: the vehicle failed safe to HOLD meanwhile; takeoff -> start(t0) on its own.
+            link.mode_name = "AUTO.LOITER"
+            phases.clear()
+            run(0.02)
+            assert agent.phase == "arming" and agent.pending_t0_ns == t0 and link.arms == arms + 1
+            run(1.5)
+            # (ready -> running within one tick: the start's t0 is past)
+            assert phases in (["arming", "taking_off", "running"],
+                              ["arming", "taking_off", "ready", "running"]), phases
+            assert agent.t0_ns == t0 and agent._recover_t0_ns is None
+            back_ns = entered["running"]
+            assert not [s for s in published if failed_ns <= s < back_ns]
+            assert published[-1] > back_ns - 100_000_000  # running in OFFBOARD again: published
+
+            # 2. A failsafe to HOLD with a fresh heartbeat, and the first retry fails: one
+            #    attempt per RECOVER_PERIOD_S, status in error keeps the mission t0.
+            run(3.0)
+            link.mode_name, link.fail_arm = "AUTO.LOITER", True
+            arms, mark = link.arms, len(published)
+            run(0.04)
+            assert agent.phase == "error" and link.arms == arms + 1
+            assert "recovery failed" in agent.last_error and "left OFFBOARD" in agent.last_error
+            run(RECOVER_PERIOD_S - 0.2)
+            assert agent.phase == "error" and link.arms == arms + 1
+            assert len(published) == mark  # nothing for the neighbours while in error
+            link.fail_arm = False
+            run(0.4)
+            assert agent.phase in ("arming", "taking_off") and link.arms == arms + 2
+            run(1.5)
+            assert agent.phase == "running" and agent.t0_ns == t0
+
+            # 3. stop in error is accepted and ends the recovery.
+            run(3.0)
+            link.mode_name = "AUTO.LOITER"
+            link.fail_arm = True
+            run(0.04)
+            assert agent.phase == "error"
+            command("stop")
+            assert agent.phase == "stopped" and agent._recover_t0_ns is None
+            link.fail_arm = False
+            arms = link.arms
+            run(RECOVER_PERIOD_S + 1.0)
+            assert agent.phase == "stopped" and link.arms == arms
+        finally:
+            agent.stop.set()
+            agent.shutdown()

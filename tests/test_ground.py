@@ -519,3 +519,238 @@ def test_non_rigid_scenario_exit_2(tmp_path, capsys: pytest.CaptureFixture[str])
     )
     assert main(["run", str(path), "--fleet", new_fleet()]) == EXIT_USAGE
     assert "not infinitesimally rigid" in capsys.readouterr().err
+
+
+# --- rejoin decisions (ground_station.station.Rejoiner) on a scripted station ------------------
+
+
+class _Watcher:
+    def __init__(self) -> None:
+        self.pending: list[tuple[str, bool, int]] = []
+        self.ids: set[str] = set()
+
+    def events(self) -> list[tuple[str, bool, int]]:
+        out, self.pending = self.pending, []
+        return out
+
+    def alive(self) -> set[str]:
+        return set(self.ids)
+
+
+class _Station:
+    """What Rejoiner uses of GroundStation; records the uploads and commands it sends."""
+
+    def __init__(self) -> None:
+        from swarm.clock import WallClock
+
+        self.clock = WallClock()
+        self.agents = _Watcher()
+        self.latest: dict[int, tuple[AgentStatus, int]] = {}
+        self.sent: list[tuple[str, int | None]] = []  # (kind, t0) and ("upload", config id)
+        self.refuse: dict[str, str] = {}
+
+    def set(self, aid: int, state: str, **kw) -> None:
+        import time
+
+        now = time.time_ns()
+        self.latest[aid] = (AgentStatus(agent_id=aid, stamp_ns=now, state=state, **kw), now)  # type: ignore[arg-type]
+
+    def statuses(self) -> dict[int, tuple[AgentStatus, int]]:
+        return self.latest
+
+    def alive_agents(self) -> set[int]:
+        return {int(i) for i in self.agents.ids}
+
+    def upload(self, configs) -> UploadReport:
+        import time
+
+        rows = []
+        for aid, cfg in configs.items():
+            self.sent.append(("upload", cfg.config_id))
+            rows.append(UploadResult(aid, "acked", round_trip_ms=1.0, config_id=cfg.config_id))
+            time.sleep(0.001)
+        return UploadReport(results=tuple(rows))
+
+    def command(self, kind: str, targets, *, t0_ns: int | None = None) -> CommandReport:
+        import time
+
+        self.sent.append((kind, t0_ns))
+        now = time.time_ns()
+        rows = tuple(
+            CommandResult(aid, "refused", self.refuse[kind], 1.0, now) if kind in self.refuse
+            else CommandResult(aid, "acked", "", 1.0, now)
+            for aid in targets
+        )
+        time.sleep(0.002)  # statuses set after this are stamped after the ack
+        return CommandReport(kind, f"{kind}-x", now, t0_ns, rows)
+
+
+def _rejoiner(**kw):
+    import time
+
+    from ground_station.mission import prepare_mission
+    from ground_station.station import Rejoiner
+
+    mission = prepare_mission(REPO / "scenarios" / "paper_square.toml", "f")
+    st = _Station()
+    st.agents.ids = {"1", "2", "3", "4"}
+    rj = Rejoiner(st, mission.configs, **kw)  # type: ignore[arg-type]
+    rj.stage, rj.t0_ns = "started", time.time_ns() - 10 * S
+    for aid in mission.agent_ids:
+        rj.acked_ns[aid] = time.time_ns() - 20 * S
+    return rj, st, mission.config_id
+
+
+def _until(rj, pred, timeout_s: float = 3.0) -> None:
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        assert time.monotonic() < deadline, rj.events
+        rj.step()
+        time.sleep(0.01)
+
+
+def test_rejoiner_brings_back_an_agent_in_error_mid_mission() -> None:
+    import time
+
+    rj, st, cid = _rejoiner(error_grace_s=0.3)
+    t0 = rj.t0_ns
+    # In error but it knows the mission (t0 and config): it gets the grace to recover itself.
+    st.set(2, "error", last_error="vehicle 2 left OFFBOARD (now AUTO.LOITER)", config_id=cid,
+           mission_t0_ns=t0)
+    rj.step()
+    assert st.sent == [] and not rj.busy()
+    time.sleep(0.35)
+    st.set(2, "error", last_error="vehicle 2 left OFFBOARD (now AUTO.LOITER)", config_id=cid,
+           mission_t0_ns=t0)
+    rj.step()
+    # It has the configuration: no upload, a takeoff, then the start once it is airborne.
+    assert st.sent == [("takeoff", None)] and rj.busy() == {2}
+    assert "agent 2 in error mid-mission (vehicle 2 left OFFBOARD" in rj.events[-1]
+    st.set(2, "ready", config_id=cid, mission_t0_ns=t0)
+    rj.step()
+    assert st.sent[-1] == ("start", t0) and not rj.busy()
+    assert rj.events[-1].startswith("agent 2 rejoined the mission (same t0) in ")
+    # Recovered by itself within the grace: nothing is sent.
+    st.sent.clear()
+    st.set(3, "error", config_id=cid, mission_t0_ns=t0)
+    rj.step()
+    st.set(3, "arming", config_id=cid, mission_t0_ns=t0)
+    time.sleep(0.35)
+    rj.step()
+    assert st.sent == [] and not rj.busy()
+
+
+def test_rejoiner_error_without_the_mission_reconfigures_at_once_not_when_dead() -> None:
+    rj, st, cid = _rejoiner(error_grace_s=60)
+    st.agents.ids.discard("4")
+    st.set(4, "error", last_error="x")  # not alive: liveliness will tell when it is back
+    st.set(1, "error", last_error="vehicle 1: no heartbeat for 3.1 s", config_id=cid - 1)
+    rj.step()
+    assert st.sent == [("upload", cid), ("takeoff", None)] and rj.busy() == {1}
+    # A takeoff it refuses fails the task (retried later), unless it is back in the mission.
+    rj2, st2, cid2 = _rejoiner(error_grace_s=0)
+    st2.refuse["takeoff"] = "takeoff: already flying the mission (state running)"
+    st2.set(1, "error", config_id=cid2, mission_t0_ns=rj2.t0_ns)
+    real_command = st2.command
+
+    def command(kind, targets, **kw):
+        report = real_command(kind, targets, **kw)
+        st2.set(1, "running", config_id=cid2, mission_t0_ns=rj2.t0_ns)  # recovered meanwhile
+        return report
+
+    st2.command = command  # type: ignore[method-assign]
+    rj2.step()
+    assert st2.sent == [("takeoff", None)] and not rj2.busy()
+    assert "agent 1 rejoined the mission (same t0): already running" in rj2.events[-1]
+
+
+def test_rejoiner_comeback_waits_for_a_fresh_status() -> None:
+    import time
+
+    rj, st, cid = _rejoiner(settle_s=0.3)
+    t0 = rj.t0_ns
+    # A hang past the lease: the token goes and comes back; the agent still runs the mission.
+    st.set(3, "running", config_id=cid, mission_t0_ns=t0)  # from before the comeback
+    now = time.time_ns()
+    st.agents.pending = [("3", False, now), ("3", True, now + 1000)]
+    rj.step()
+    assert rj.busy() == {3} and st.sent == []
+    assert rj.events[-2:] == ["agent 3 lost (liveliness)", "agent 3 is back (liveliness): checking its status"]
+    time.sleep(0.1)
+    st.set(3, "holding", config_id=cid, mission_t0_ns=t0)
+    _until(rj, lambda: not rj.busy())
+    assert st.sent == []  # no takeoff: a running agent refuses it
+    assert rj.events[-1].startswith("agent 3 rejoined the mission (same t0): already holding after 0.")
+    # A restart: waits for a configuration -> upload, takeoff, start with the mission t0.
+    st.set(3, "running", config_id=cid, mission_t0_ns=t0)  # (a holding fleet: hold it too)
+    st.agents.pending = [("2", True, time.time_ns())]
+    rj.step()
+    assert st.sent == []
+    st.set(2, "waiting_config")
+    rj.step()  # a new process: no need to let it settle
+    assert st.sent == [("upload", cid), ("takeoff", None)]
+    st.set(2, "taking_off", config_id=cid)
+    rj.step()
+    assert st.sent[-1] == ("takeoff", None) and rj.busy() == {2}
+    st.set(2, "ready", config_id=cid)
+    rj.step()
+    assert st.sent[-1] == ("start", t0) and not rj.busy()
+    # No fresh status at all within the settle time: upload and take off as before.
+    st.sent.clear()
+    st.agents.pending = [("4", True, time.time_ns() + S)]  # every status predates it
+    _until(rj, lambda: st.sent)
+    assert st.sent == [("upload", cid), ("takeoff", None)]
+
+
+# --- upload: an agent's queryable discovered late, or never ----------------------------------
+
+_SERVE_ONE = """
+import sys, time
+from swarm import transport
+from swarm.messages import AgentConfig, ConfigAck, decode
+fleet, aid = sys.argv[1], int(sys.argv[2])
+with transport.open_session() as s:
+    def ack(payload):
+        cfg = decode(payload, AgentConfig)
+        return ConfigAck(agent_id=aid, config_id=cfg.config_id, ok=True)
+    q = transport.serve_config(s, fleet, aid, ack)
+    print("serving", flush=True)
+    sys.stdin.read()
+"""
+
+
+@pytest.mark.slow
+def test_upload_waits_for_a_late_queryable_then_names_a_missing_agent() -> None:
+    import time
+
+    from ground_station.mission import prepare_mission
+    from ground_station.station import GroundStation
+
+    fleet = new_fleet("up")
+    mission = prepare_mission(REPO / "scenarios" / "paper_square.toml", fleet)
+    with GroundStation.open(fleet, timeout_s=8.0) as station:
+        # The agent's process starts now: its session and queryable take a while to appear.
+        proc = subprocess.Popen([PY, "-c", _SERVE_ONE, fleet, "1"], cwd=REPO, stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, text=True)
+        try:
+            started = time.monotonic()
+            report = station.upload({1: mission.configs[1]})
+            took = time.monotonic() - started
+            row = report.results[0]
+            print(f"late queryable: {row.result} after {took:.2f} s, {row.attempts} tries")
+            assert row.ok and row.attempts > 1, row
+            assert proc.stdout is not None and proc.stdout.readline().strip() == "serving"
+        finally:
+            proc.communicate("", timeout=20)
+        # Nobody serves agent 3: missing after the timeout, the reason names the agent.
+        started = time.monotonic()
+        report = station.upload({3: mission.configs[3]}, timeout_s=1.0)
+        took = time.monotonic() - started
+        row = report.results[0]
+        print(f"missing agent: {row.sentence()} ({took:.2f} s)")
+        assert row.result == "missing" and row.attempts > 3
+        assert 1.0 <= took < 3.0
+        assert row.sentence().startswith(f"agent 3 missing: no agent 3 in fleet {fleet!r}")
+        assert "still nothing after" in row.reason and "over 1.0 s" in row.reason
