@@ -70,6 +70,15 @@ def design_json(scenario: Scenario, design: Design) -> dict[str, Any]:
         "agents": agents,
         "edges": edges,
         "rigidity": scenario.rigidity.to_dict(),
+        # The sampled loop (scenario.fastest_mode): T c lambda_max, stable below 2, and the
+        # hold lead the agents use for it.
+        "sampling": {
+            "rate_hz": scenario.rate_hz,
+            "gain": scenario.gain,
+            "loop_gain": scenario.loop_gain,
+            "hold_lead": scenario.effective_hold_lead,
+            "hold_lead_asked": scenario.hold_lead,
+        },
     }
 
 
@@ -86,6 +95,9 @@ def format_design(doc: dict[str, Any]) -> str:
         f"motion: velocity {motion['velocity_m_s']} m/s, angular velocity"
         f" {motion['angular_velocity_rad_s']} rad/s, scaling {motion['scaling']['kind']}"
         f" (sources: {', '.join(f'{k} {v}' for k, v in motion['sources'].items())}; method {doc['method']})",
+        f"sampling: {doc['sampling']['rate_hz']:g} Hz, gain {doc['sampling']['gain']:g}: T c lambda_max"
+        f" {doc['sampling']['loop_gain']:.3f} (stable below 2), hold lead {doc['sampling']['hold_lead']:.3g}"
+        f" of a period (asked {doc['sampling']['hold_lead_asked']:g})",
         "",
         f"{'edge':>5} {'tail':>5} {'head':>5} {'d* (m)':>10}"
         f" {'mu_v':>10} {'mu_w':>10} {'mu_s':>10} {'~mu_v':>10} {'~mu_w':>10} {'~mu_s':>10}",

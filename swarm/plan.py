@@ -99,7 +99,7 @@ def make_agent_configs(
             scale_compensated_rotation=scenario.compensate_rotation,
             rate_hz=scenario.rate_hz,
             neighbour_timeout_s=scenario.neighbour_timeout_s,
-            hold_lead_s=scenario.hold_lead / scenario.rate_hz,
+            hold_lead_s=scenario.effective_hold_lead / scenario.rate_hz,
             altitude_m=float(altitude_m[agent_id - 1]),
         )
         for agent_id, edges in shares.items()

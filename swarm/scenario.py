@@ -29,7 +29,7 @@ from swarm import scaling as scaling_signals
 from swarm.errors import RigidityError, ScalingError, ScenarioError
 from swarm.graph import Framework, edges_from_ids, edges_to_ids, henneberg_framework
 from swarm.messages import ScalingNone, ScalingSpec
-from swarm.rigidity import RigidityReport, check_rigidity
+from swarm.rigidity import RigidityReport, check_rigidity, rigidity_matrix
 
 __all__ = [
     "SCENARIO_DIR",
@@ -133,9 +133,21 @@ class Scenario:
     altitude_m: float
     neighbour_timeout_s: float
     rigidity: RigidityReport
-    hold_lead: float = 0.5  # fraction of the control period the law is evaluated ahead
+    hold_lead: float = 0.5  # fraction of the control period the law is evaluated ahead (asked)
+    loop_gain: float = 0.0  # T c lambda_max: the sampled loop's fastest mode (fastest_mode)
     source_toml: str = ""
     path: Path | None = None
+
+    @property
+    def effective_hold_lead(self) -> float:
+        """The hold lead the agents use: agents.hold_lead, reduced so the fastest mode keeps
+        half its stability margin. With lead l the sampled loop of a mode with a = T c lambda
+        is x' = (1 - a) x - a l w, w' = -a x - a l w (w: the last step flown), stable for
+        a < 2 / (1 + 2 l); the lead is kept only while a (1 + 2 l) <= 1."""
+        a = self.loop_gain
+        if a <= 0.0 or a * (1.0 + 2.0 * self.hold_lead) <= 1.0:
+            return self.hold_lead
+        return max(0.0, min(self.hold_lead, (1.0 / a - 1.0) / 2.0))
 
     @property
     def n_agents(self) -> int:
@@ -377,6 +389,15 @@ def _validate(file: _File, text: str, path: Path | None) -> Scenario:
     report = check_rigidity(positions, edges)
     if not report.ok:
         raise RigidityError("formation: " + "; ".join(report.problems))
+    lam = fastest_mode(positions, edges)
+    loop_gain = gain * lam / rate_hz
+    if loop_gain >= LOOP_GAIN_LIMIT:
+        raise ScenarioError(
+            f"agents.rate_hz = {rate_hz:g} is too slow for formation.gain = {gain:g} on this shape:"
+            f" the sampled loop's fastest mode has T c lambda_max = {loop_gain:.2f} (lambda_max"
+            f" {lam:.3g}), unstable at 2; raise agents.rate_hz above"
+            f" {gain * lam / LOOP_GAIN_LIMIT:.0f} Hz or lower the gain"
+        )
     return Scenario(
         name=file.name,
         description=file.description,
@@ -395,10 +416,23 @@ def _validate(file: _File, text: str, path: Path | None) -> Scenario:
         altitude_m=altitude_m,
         neighbour_timeout_s=timeout_s,
         hold_lead=hold_lead,
+        loop_gain=loop_gain,
         rigidity=report,
         source_toml=text,
         path=path,
     )
+
+
+LOOP_GAIN_LIMIT = 1.8  # T c lambda_max: 2 is the sampled gradient loop's stability limit
+
+
+def fastest_mode(positions_m: np.ndarray, edges: np.ndarray) -> float:
+    """lambda_max of Rn Rn^T, Rn the rigidity matrix with unit rows (the law uses unit vectors):
+    near the shape, the errors obey e' = -c Rn Rn^T e, so the fastest mode decays at c lambda_max
+    and a zero-order hold of period T is stable only while T c lambda_max < 2."""
+    z = positions_m[edges[:, 0]] - positions_m[edges[:, 1]]
+    rn = rigidity_matrix(positions_m, edges) / np.linalg.norm(z, axis=1)[:, None]
+    return float(np.linalg.eigvalsh(rn @ rn.T).max())
 
 
 def _initial(

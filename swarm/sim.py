@@ -106,7 +106,7 @@ def simulate(
 
     rate_hz (sampled mode) defaults to the scenario's agents.rate_hz; measurement_age_s is how
     old the positions the controller sees are (sampled mode only); hold_lead (sampled, default
-    the scenario's agents.hold_lead) is where in the period the law is evaluated, as the agents
+    the scenario's effective_hold_lead) is where in the period the law is evaluated, as the agents
     do: positions extrapolated there with the velocity being flown (not with a measurement age).
     """
     design = design if design is not None else design_formation(scenario)
@@ -142,7 +142,7 @@ def simulate(
             times,
             rate_hz or scenario.rate_hz,
             measurement_age_s,
-            scenario.hold_lead if hold_lead is None else hold_lead,
+            scenario.effective_hold_lead if hold_lead is None else hold_lead,
         )
     else:
         raise SwarmError(f"unknown mode {mode!r} (continuous or sampled)")

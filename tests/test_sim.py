@@ -165,3 +165,19 @@ def test_sim_refuses_bad_options(tmp_path, capsys):
     assert main(args + ["--measurement-age", "0.02"]) == 2
     assert "--mode sampled" in capsys.readouterr().err
     assert main([str(tmp_path / "missing.toml")]) == 2
+
+
+def test_the_hold_lead_is_reduced_where_it_would_destabilise_the_sampled_loop():
+    """With lead l a mode with a = T c lambda is stable only for a < 2 / (1 + 2 l): the
+    20-agent file at 20 Hz (a = 1.5) diverges with the asked 0.5 and converges with the lead
+    the scenario actually uses (0 there); at 50 Hz (a = 0.6) the lead is only trimmed."""
+    base = load_scenario(bundled("henneberg_20.toml"))
+    slow = replace(base, rate_hz=20.0, loop_gain=base.loop_gain * 50.0 / 20.0)
+    assert slow.loop_gain == pytest.approx(1.497, abs=1e-3)
+    assert slow.effective_hold_lead == 0.0
+    assert base.effective_hold_lead == pytest.approx((1 / base.loop_gain - 1) / 2)
+    asked = simulate(slow, "sampled", duration_s=20.0, hold_lead=0.5)
+    used = simulate(slow, "sampled", duration_s=20.0)
+    print(asked.steady_state_max_abs_error_m(), used.steady_state_max_abs_error_m())
+    assert not asked.steady_state_max_abs_error_m() < 1.0  # diverged (or nan)
+    assert used.steady_state_max_abs_error_m() < 0.1
