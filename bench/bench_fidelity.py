@@ -11,11 +11,12 @@ same swarm.sim.simulate, sampled at 500 Hz and interpolated with its velocities)
   (x = north, y = east; the plant starts each vehicle at the scenario's initial position, so
   the frames agree; `initial_offset_m` shows how well: where the vehicles hovered when the
   mission started, against the scenario's initial positions).
-With a distributed run there is one more row: `swarm sim` sampled with the run's median data
-age as the measurement age, the simplest model of what the run adds to sampling.
+With distributed runs there is one more row: `swarm sim` sampled with the runs' median data
+age as the measurement age (not extrapolated, unlike the agents), the simplest model of what
+the run adds to sampling. With --repeat N > 1 there are N run rows and their median row.
 
     swarm bench fidelity [--scenario scenarios/paper_square.toml] [--rate 50] [--duration 20]
-                         [--no-run] [--json]
+                         [--repeat 1] [--no-run] [--json]
 Writes bench/results/fidelity.json (or --results FILE).
 """
 
@@ -36,7 +37,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from bench.bench_scale import run_fleet, scenario_text, stop_on_sigterm, write_rows  # noqa: E402
+from bench.bench_scale import median_row, run_fleet, scenario_text, stop_on_sigterm, write_rows  # noqa: E402
 from bench.common import RESULTS, emit  # noqa: E402
 
 __all__ = ["main", "bench_fidelity", "REQUIRED_KEYS", "markdown_table"]
@@ -175,6 +176,7 @@ def bench_fidelity(
     duration_s: float | None = None,
     *,
     with_run: bool = True,
+    repeat: int = 1,
     runs_dir: Path | None = None,
     emit_json: bool | None = None,
 ) -> list[dict[str, Any]]:
@@ -212,13 +214,18 @@ def bench_fidelity(
         _sim(path, sampled, "sampled", rate_hz, duration_s)
         add(_row("sim_sampled", f"swarm sim sampled at {rate_hz:g} Hz", rate_hz, sampled, scenario, ref))
         if with_run:
-            out = base / "run"
-            run = run_fleet(path, scenario.n_agents, duration_s, out,
-                            fleet=f"bf{uuid.uuid4().hex[:8]}")
-            if (out / "report.json").exists():
-                row = _row("run", f"swarm run (processes) at {rate_hz:g} Hz", rate_hz, out, scenario, ref)
+            runs = []
+            for k in range(1, repeat + 1):
+                out = base / f"run{k}"
+                run = run_fleet(path, scenario.n_agents, duration_s, out,
+                                fleet=f"bf{uuid.uuid4().hex[:8]}")
+                label = f"swarm run (processes) at {rate_hz:g} Hz" + (f", run {k}/{repeat}" if repeat > 1 else "")
+                if not (out / "report.json").exists():
+                    add({"benchmark": "fidelity", "mode": "run", "label": label, "rate_hz": rate_hz,
+                         "failure": run.failure or "no report"})
+                    continue
+                row = _row("run", label, rate_hz, out, scenario, ref)
                 loop = run.report.get("loop", {})
-                age_ms = (loop.get("data_age_ms") or {}).get("p50")
                 row.update({
                     "rate_hz_min": loop.get("rate_hz_min"),
                     "deadline_miss_ratio": loop.get("deadline_miss_ratio"),
@@ -228,17 +235,22 @@ def bench_fidelity(
                     "failure": run.failure or None,
                 })
                 add(row)
-                if age_ms is not None:
-                    aged = base / "sim_sampled_aged"
-                    _sim(path, aged, "sampled", rate_hz, duration_s, age_ms / 1e3)
-                    row = _row("sim_sampled_aged",
-                               f"swarm sim sampled at {rate_hz:g} Hz, measurements {age_ms:.1f} ms old"
-                               " (the run's median data age, not extrapolated)", rate_hz, aged, scenario, ref)
-                    row["measurement_age_ms"] = age_ms
-                    add(row)
-            else:
-                add({"benchmark": "fidelity", "mode": "run", "rate_hz": rate_hz,
-                     "failure": run.failure or "no report"})
+                runs.append(row)
+            if len(runs) > 1:
+                med = median_row(runs)
+                med.update({"mode": "run_median", "label": f"swarm run at {rate_hz:g} Hz, median of {len(runs)}",
+                            "runs": len(runs)})
+                add(med)
+            ages = [r["data_age_ms"]["p50"] for r in runs if (r.get("data_age_ms") or {}).get("p50")]
+            if ages:
+                age_ms = float(np.median(ages))
+                aged = base / "sim_sampled_aged"
+                _sim(path, aged, "sampled", rate_hz, duration_s, age_ms / 1e3)
+                row = _row("sim_sampled_aged",
+                           f"swarm sim sampled at {rate_hz:g} Hz, measurements {age_ms:.1f} ms old"
+                           " (the run's median data age, not extrapolated)", rate_hz, aged, scenario, ref)
+                row["measurement_age_ms"] = age_ms
+                add(row)
     finally:
         if not keep:
             shutil.rmtree(base, ignore_errors=True)
@@ -279,6 +291,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rate", type=float, default=50.0, help="control rate, Hz (sampled and run)")
     p.add_argument("--duration", type=float, default=None, help="seconds (default: the scenario's)")
     p.add_argument("--no-run", action="store_true", help="only the two simulations")
+    p.add_argument("--repeat", type=int, default=1, help="distributed runs (with a median row)")
     p.add_argument("--keep-runs", type=Path, default=None, help="keep the run directories here")
     p.add_argument("--results", type=Path, default=RESULTS / "fidelity.json", help="results file")
     p.add_argument("--json", action="store_true", help="one JSON object per configuration")
@@ -286,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
     sys.setswitchinterval(0.0005)
     stop_on_sigterm()
     rows = bench_fidelity(
-        args.scenario, args.rate, args.duration, with_run=not args.no_run,
+        args.scenario, args.rate, args.duration, with_run=not args.no_run, repeat=args.repeat,
         runs_dir=args.keep_runs, emit_json=True if args.json else None,
     )
     write_rows(args.results, rows, "swarm bench fidelity " + " ".join(argv))

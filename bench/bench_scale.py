@@ -71,6 +71,7 @@ __all__ = [
     "bench_config",
     "write_rows",
     "markdown_table",
+    "median_row",
     "stop_on_sigterm",
 ]
 
@@ -439,7 +440,8 @@ class _Children:
         """SIGTERM to each group, then SIGKILL what is still there after the grace period."""
         procs = [self.procs[n] for n in names if n in self.procs]
         for proc in procs:
-            _signal_group(proc, signal.SIGTERM)
+            if proc.poll() is None:
+                _signal_group(proc, signal.SIGTERM)
         deadline = time.monotonic() + _GRACE_S
         for proc in procs:
             try:
@@ -453,11 +455,12 @@ class _Children:
             if proc.poll() is None:
                 _signal_group(proc, signal.SIGKILL)
                 proc.wait(10)
-            else:
-                _signal_group(proc, signal.SIGKILL)  # stray grandchildren of the group, if any
 
 
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+    """Only for a child not yet reaped (poll() is None just before): its pid, hence its group
+    id, cannot have been reused. pids wrap quickly here (pid_max 32768, and every thread of
+    100 agent processes takes one), so a signal to a reaped child's group could hit a stranger."""
     try:
         os.killpg(proc.pid, sig)
     except (ProcessLookupError, PermissionError):
@@ -746,6 +749,11 @@ def scale_row(
         "plant_counters": run.plant_counters,
         "steady_state_max_abs_error_m": _get(rep, "formation", "steady_state_max_abs_error_m"),
         "rms_error_m": _get(rep, "formation", "rms_error_m"),
+        # The machine's stalls (swarm.report): the error outside them, and what they explain.
+        "steady_state_max_abs_error_m_outside_stalls": _get(
+            rep, "formation", "machine_stalls", "steady_state_max_abs_error_m_outside"
+        ),
+        "machine_stalls": _get(rep, "formation", "machine_stalls"),
         "settling_time_s": _get(rep, "formation", "settling_time_s"),
         "startup_s": run.startup_s,
         "upload_attempts": run.upload_attempts,
@@ -878,7 +886,7 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
     head = (
         "| agents | rate Hz | rate min / median Hz | deadline miss | latency p50 / p99 ms |"
         " data age p50 / p99 ms | CPU total % (per agent, plant, recorder) | RSS / PSS total MB |"
-        " machine CPU % (other) | load 1m | recorder gaps | ss max abs e m | ok |"
+        " machine CPU % (other) | load 1m | recorder gaps | ss max abs e m (outside stalls) | ok |"
     )
     lines = [head, "|" + " --- |" * (head.count("|") - 1)]
     for r in rows:
@@ -894,7 +902,8 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
             f" {_fmt(cpu.get('recorder'))}) | {_fmt(g('rss_mb_total'), 4)} / {_fmt(g('pss_mb_total'), 4)}"
             f" | {_fmt(g('machine_cpu_percent'))} ({_fmt(g('other_cpu_percent'))})"
             f" | {_fmt(_get(r, 'load_avg_1m', 'median'))} | {_fmt(g('recorder_gaps'))}"
-            f" | {_fmt(g('steady_state_max_abs_error_m'))} | {_fmt(g('ok'))}"
+            f" | {_fmt(g('steady_state_max_abs_error_m'))} ({_fmt(g('steady_state_max_abs_error_m_outside_stalls'))})"
+            f" | {_fmt(g('ok'))}"
             + (f" ({failure[:120]}{'...' if len(failure) > 120 else ''})" if failure else "")
             + " |"
         )

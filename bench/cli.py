@@ -1,5 +1,6 @@
 """`swarm bench <name> [options]`: run one benchmark; results go to bench/results/<name>.json.
 
+    swarm bench machine     the scheduling floor: how late a bare 50 Hz sleep loop wakes
     swarm bench transport   state latency/CPU with 4, 25, 100 publishers; Zenoh/MAVLink floors
     swarm bench design      design time 100..10,000 agents; one-process simulation speed
     swarm bench plant       SITL plant: vehicles per core at full telemetry rate
@@ -7,6 +8,7 @@
     swarm bench recorder    recorder throughput, MB per agent-minute
     swarm bench scale       multi-process runs over fleet sizes and rates
     swarm bench fidelity    sim continuous vs sim sampled vs distributed run
+    swarm bench faults      kills, hangs, 20% loss, 50 ms delay on real fleets (times, errors)
     swarm bench quick       a few-minute subset of all of the above (`make bench`)
 """
 
@@ -18,6 +20,7 @@ import sys
 __all__ = ["main", "BENCHMARKS"]
 
 BENCHMARKS = {
+    "machine": "bench.bench_machine",
     "transport": "bench.bench_transport",
     "design": "bench.bench_design",
     "plant": "bench.bench_plant",
@@ -25,6 +28,7 @@ BENCHMARKS = {
     "recorder": "bench.bench_recorder",
     "scale": "bench.bench_scale",
     "fidelity": "bench.bench_fidelity",
+    "faults": "bench.bench_faults",
     "quick": "bench.bench_quick",
 }
 

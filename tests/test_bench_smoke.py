@@ -23,7 +23,7 @@ REQUIRED_KEYS = (
 )
 
 
-@pytest.mark.parametrize("name", ["scale", "fidelity", "quick"])
+@pytest.mark.parametrize("name", ["machine", "scale", "fidelity", "faults", "quick"])
 def test_help(name: str) -> None:
     done = subprocess.run(
         [PY, "-m", "swarm.cli", "bench", name, "--help"],
