@@ -162,6 +162,11 @@ def _row(mode: str, label: str, rate_hz: float | None, out: Path, scenario, ref:
         "rate_hz": rate_hz,
         "steady_state_max_abs_error_m": form["steady_state_max_abs_error_m"],
         "rms_error_m": form["rms_error_m"],
+        # outside the 0.3 s after each machine stall (swarm.report formation.machine_stalls)
+        "steady_state_max_abs_error_m_outside_stalls": (form.get("machine_stalls") or {}).get(
+            "steady_state_max_abs_error_m_outside"
+        ),
+        "machine_stalls": (form.get("machine_stalls") or {}).get("count"),
         "settling_time_s": form["settling_time_s"],
         "angular_velocity_measured_rad_s": form["angular_velocity_rad_s"]["measured"],
         "duration_s": report["duration_s"],

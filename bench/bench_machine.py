@@ -3,7 +3,8 @@
 Every process of a run is such a loop (the agents at the control rate, the plant at its step
 rate), so this is the lateness no code of ours can beat. `--loops N` runs N separate
 processes at once (nothing else: no Zenoh, no numpy work), each sleeping to absolute 50 Hz
-deadlines; a row per loop plus `coincident_stalls`, the stalls > 60 ms that every loop saw at
+deadlines; a row per loop (lateness, the share of ticks more than half a period late: the agents'
+deadline-miss ratio of a loop that does nothing) plus `coincident_stalls`, the stalls > 60 ms that every loop saw at
 the same moment (the whole machine was descheduled, not one process).
 
     swarm bench machine [--seconds 30] [--loops 2] [--rate 50] [--json]
@@ -76,6 +77,8 @@ def bench_machine(seconds: float, loops: int, rate_hz: float, as_json: bool) -> 
                 "p99": float(np.percentile(late, 99) * 1e3),
                 "max": float(late.max() * 1e3),
             },
+            # What the agents call a missed deadline: a tick more than half a period late.
+            "deadline_miss_ratio": float(np.mean(late > 0.5 / rate_hz)),
             "stalls_over_60ms": len(stalls),
             "stalls_per_minute": len(stalls) * 60.0 / seconds,
         }

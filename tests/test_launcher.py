@@ -101,3 +101,29 @@ def test_an_earlier_run_in_out_is_refused_before_anything_starts(tmp_path):
     (out / "notes.txt").write_text("mine\n")
     _prepare_out(out, overwrite=True)
     assert sorted(p.name for p in out.rglob("*")) == ["logs", "notes.txt"]
+
+
+def test_secure_tls_run_flies_through_the_acl_router_with_signed_mavlink(tmp_path):
+    """`swarm run --secure --tls`: every process is an authenticated TLS client of one router
+    enforcing the ACL, and every agent signs MAVLink to its vehicle; the fleet still flies."""
+    out = tmp_path / "run"
+    fleet = new_fleet("sec")
+    argv = [
+        PY, "-m", "swarm.cli", "run", str(REPO / "scenarios" / "paper_square.toml"),
+        "--secure", "--tls", "--router-port", str(free_port_base(1)),
+        "--out", str(out), "--duration", "10", "--fleet", fleet,
+        "--agent-port-base", str(free_port_base(8)), "--plant-port-base", str(free_port_base(8)),
+    ]
+    done = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stderr[-2000:] + done.stdout[-2000:]
+    assert not _fleet_processes(fleet)
+    codes = json.loads((out / "logs" / "exit_codes.json").read_text())
+    assert "router" in codes and all(code == 0 for code in codes.values()), codes
+    report = json.loads((out / "report.json").read_text())
+    assert report["formation"]["machine_stalls"]["steady_state_max_abs_error_m_outside"] < 0.05
+    # Signed: the plant counted no signature failures and accepted the agents' setpoints.
+    plant_log = (out / "logs" / "plant.log").read_text()
+    last = json.loads(plant_log.rsplit("PLANT_STATUS ", 1)[1].splitlines()[0])
+    assert last["signature_failures"] == 0 and last["counters"]["setpoints_accepted"] > 1000, last
+    ready = json.loads(plant_log.split("PLANT_READY ", 1)[1].splitlines()[0])
+    assert ready["signing"] is True
