@@ -573,6 +573,7 @@ class Agent:
                 data_age_s=self._last_data_age_s if in_mission else 0.0,
                 dropped=dropped,
                 deadline_misses=self._deadline_misses,
+                commanded_hold=self.commanded_hold and in_mission,
             )
         )
 

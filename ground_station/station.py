@@ -646,8 +646,10 @@ class Rejoiner:
         if not start.ok:
             self._fail(task, start.reason())
             return
-        others = [s.state for a, (s, _) in statuses.items() if a != aid and a in self.configs]
-        if others and others.count("holding") * 2 > len(others):
+        # Held by command, not holding for a stale neighbour (the rejoining agent's neighbours
+        # hold because of it: a hold inferred from that would keep it held for good).
+        others = [s.commanded_hold for a, (s, _) in statuses.items() if a != aid and a in self.configs]
+        if others and sum(others) * 2 > len(others):
             hold = st.command("hold", [aid])
             if not hold.ok:
                 self._fail(task, hold.reason())

@@ -209,6 +209,7 @@ class AgentStatus(_Msg, kw_only=True):
     data_age_s: float = 0.0
     dropped: dict[str, int] = {}  # malformed messages counted and dropped, by kind
     deadline_misses: int = 0  # control ticks started more than half a period late (or skipped)
+    commanded_hold: bool = False  # holding on a fleet command (not for a stale neighbour)
 
 
 # --- ground station -> agent ---------------------------------------------------------------

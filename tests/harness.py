@@ -370,6 +370,12 @@ class FormationMetrics:
     heading_rad: np.ndarray  # unwrapped heading of the formation (from edge 1)
     longest_stall_s: float = 0.0  # of the `reports` stalls overlapping the window
     freeze_allowance_m: float = 0.0  # the error a freeze that long explains (swarm.report)
+    kept: np.ndarray | None = None  # per frame: outside `exclude` and the machine's stalls
+
+    @property
+    def side_kept_m(self) -> np.ndarray:
+        """|p1 - p2| over the frames outside the machine's stalls (all if none were left out)."""
+        return self.side_m if self.kept is None or not self.kept.any() else self.side_m[self.kept]
 
 
 def formation_metrics(
@@ -443,6 +449,7 @@ def formation_metrics(
         heading_rad=heading_u,
         longest_stall_s=longest,
         freeze_allowance_m=report.freeze_allowance_m(t_s, np.array(zs), longest),
+        kept=keep,
     )
 
 
@@ -478,7 +485,7 @@ def check_steady_state(m: FormationMetrics, label: str, tol_m: float = 0.05) -> 
         f" {100 * m.stall_excluded_fraction:.0f}% of the window after machine stalls (raw"
         f" {m.raw_steady_state_max_abs_error_m:.4f} m; longest stall {1e3 * m.longest_stall_s:.0f} ms"
         f" explains {m.freeze_allowance_m:.3f} m), angular velocity {m.angular_velocity_rad_s:.5f}"
-        f" rad/s, side {m.side_m.min():.2f}..{m.side_m.max():.2f} m"
+        f" rad/s, side {m.side_kept_m.min():.2f}..{m.side_kept_m.max():.2f} m outside stalls"
     )
     print(text)
     assert m.stall_excluded_fraction < 0.5, text  # a window that is mostly stalls measures nothing

@@ -218,7 +218,7 @@ def test_paper_square_converges_to_the_papers_motion(paper):
     print(f"angular velocity: design {w:.5f}, expected mean over the window {want:.5f} rad/s")
     assert abs(m.angular_velocity_rad_s - want) <= 0.02 * abs(want)
     # The square breathes between 11 and 19 m (15 m +- 2 h with h = 2).
-    assert 10.8 < m.side_m.min() < 11.3 and 18.7 < m.side_m.max() < 19.2
+    assert 10.8 < m.side_kept_m.min() < 11.3 and 18.7 < m.side_kept_m.max() < 19.2
 
 
 def test_control_reports_carry_inputs_and_timing_and_replay_exactly(paper):
@@ -297,7 +297,8 @@ def test_initial_headings_do_not_change_the_formation_motion(paper, turned):
     a, b = paper.metrics, turned.metrics
     check_steady_state(b, "other headings")
     assert abs(b.angular_velocity_rad_s - a.angular_velocity_rad_s) <= 0.02 * abs(a.angular_velocity_rad_s)
-    assert abs(b.side_m.min() - a.side_m.min()) < 0.1 and abs(b.side_m.max() - a.side_m.max()) < 0.1
+    sa, sb = a.side_kept_m, b.side_kept_m  # a freeze bends the side like any edge: outside them
+    assert abs(sb.min() - sa.min()) < 0.1 and abs(sb.max() - sa.max()) < 0.1
     # The same motion in the world, not only the same numbers: the same heading, and the same
     # centroid path up to what the asynchronous start transient (3 m perturbations corrected
     # at up to c * 3 = 15 m/s) leaves; a heading leaking into the law would differ by metres.

@@ -754,3 +754,25 @@ def test_upload_waits_for_a_late_queryable_then_names_a_missing_agent() -> None:
         assert 1.0 <= took < 3.0
         assert row.sentence().startswith(f"agent 3 missing: no agent 3 in fleet {fleet!r}")
         assert "still nothing after" in row.reason and "over 1.0 s" in row.reason
+
+
+@pytest.mark.parametrize("commanded", [False, True])
+def test_a_rejoining_agent_is_held_only_when_the_fleet_is_held_by_command(commanded: bool) -> None:
+    """Neighbours hold while the agent is gone (stale neighbour): a rejoin must not read that as
+    a fleet hold, or it holds the agent for good and the formation never reconverges (seen in
+    the netns partition test). Only a commanded hold (AgentStatus.commanded_hold) is copied."""
+    import time
+
+    rj, st, cid = _rejoiner()
+    t0 = rj.t0_ns
+    for aid in (1, 3, 4):
+        st.set(aid, "holding", config_id=cid, mission_t0_ns=t0, commanded_hold=commanded,
+               stale_neighbours=[] if commanded else [2])
+    st.agents.pending = [("2", True, time.time_ns())]
+    rj.step()
+    st.set(2, "waiting_config")
+    rj.step()
+    st.set(2, "ready", config_id=cid)
+    _until(rj, lambda: not rj.busy())
+    assert ("start", t0) in st.sent
+    assert (("hold", None) in st.sent) is commanded, st.sent
