@@ -776,7 +776,11 @@ def _judge(row: dict[str, Any], n_agents: int, rate_hz: float, tol_m: float) -> 
         and rate_min is not None and rate_min >= 0.99 * rate_hz
         and miss is not None and miss < 0.01
     )
-    row["converged"] = bool(err is not None and err < tol_m)
+    # As swarm run judges it: outside the machine's stalls (swarm.launcher.convergence_failure).
+    from swarm.launcher import convergence_failure
+
+    form = {"steady_state_max_abs_error_m": err, "machine_stalls": row.get("machine_stalls")}
+    row["converged"] = bool(err is not None and not convergence_failure(form, tol_m))
     row["ok"] = bool(row["holds_rate"] and row["converged"] and not row["failure"])
 
 

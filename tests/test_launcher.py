@@ -127,3 +127,21 @@ def test_secure_tls_run_flies_through_the_acl_router_with_signed_mavlink(tmp_pat
     assert last["signature_failures"] == 0 and last["counters"]["setpoints_accepted"] > 1000, last
     ready = json.loads(plant_log.split("PLANT_READY ", 1)[1].splitlines()[0])
     assert ready["signing"] is True
+
+
+def test_convergence_is_judged_outside_the_machines_stalls():
+    from swarm.launcher import convergence_failure
+
+    def form(raw, outside=None, count=0, fraction=0.0, allowance=0.0, longest=0.0):
+        return {"steady_state_max_abs_error_m": raw, "machine_stalls": {
+            "count": count, "steady_state_max_abs_error_m_outside": outside, "excluded_fraction": fraction,
+            "freeze_allowance_m": allowance, "longest_s": longest}}
+
+    assert convergence_failure(form(0.05), 0.1) == ""
+    assert "0.15 m, tolerance 0.1 m" in convergence_failure(form(0.15), 0.1)
+    # The CI case: a 157 ms freeze took the raw maximum to 0.106 m, 0.016 m outside it.
+    assert convergence_failure(form(0.106, 0.016, 10, 0.2, 0.2, 0.157), 0.1) == ""
+    assert "outside the machine's stalls" in convergence_failure(form(0.2, 0.15, 10, 0.2, 0.5, 0.2), 0.1)
+    assert "longest freeze (200 ms) explains" in convergence_failure(form(0.9, 0.02, 3, 0.1, 0.2, 0.2), 0.1)
+    assert "nothing to judge" in convergence_failure(form(0.15, 0.01, 40, 0.6, 0.1, 0.1), 0.1)
+    assert "no steady-state error" in convergence_failure({"steady_state_max_abs_error_m": None}, 0.1)
