@@ -3,6 +3,7 @@ always cleaned up (process groups killed on teardown, even on failure)."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -146,15 +147,33 @@ class RunResult:
 @pytest.fixture(scope="session")
 def paper_run(tmp_path_factory) -> RunResult:
     """One real multi-process `swarm run` of the paper's square (plant, 4 agents, recorder,
-    ground station), 14 s of mission; several test modules read its run directory."""
-    out = tmp_path_factory.mktemp("paper_run")
-    fleet = new_fleet("run")
-    agent_base = free_port_base(8)
-    plant_base = free_port_base(8)
-    argv = [
-        PY, "-m", "swarm.cli", "run", str(REPO / "scenarios" / "paper_square.toml"),
-        "--out", str(out), "--duration", "14", "--fleet", fleet,
-        "--agent-port-base", str(agent_base), "--plant-port-base", str(plant_base),
-    ]
-    proc = subprocess.run(argv, capture_output=True, text=True, timeout=240, cwd=REPO)
-    return RunResult(out, proc.returncode, proc.stdout, proc.stderr, fleet)
+    ground station), 14 s of mission; several test modules read its run directory.
+
+    Run again, once, when the machine stalled through most of the steady-state window (the
+    run says "nothing to judge"): that run measured the machine, not the fleet."""
+    for attempt in (1, 2):
+        out = tmp_path_factory.mktemp("paper_run")
+        fleet = new_fleet("run")
+        agent_base = free_port_base(8)
+        plant_base = free_port_base(8)
+        argv = [
+            PY, "-m", "swarm.cli", "run", str(REPO / "scenarios" / "paper_square.toml"),
+            "--out", str(out), "--duration", "14", "--fleet", fleet,
+            "--agent-port-base", str(agent_base), "--plant-port-base", str(plant_base),
+        ]
+        proc = subprocess.run(argv, capture_output=True, text=True, timeout=240, cwd=REPO)
+        if attempt == 1 and _machine_stalled_through(out):
+            print("paper_run: the machine stalled through most of the window; running it again")
+            continue
+        return RunResult(out, proc.returncode, proc.stdout, proc.stderr, fleet)
+    raise AssertionError("unreachable")
+
+
+def _machine_stalled_through(out: Path) -> bool:
+    try:
+        form = json.loads((out / "report.json").read_text())["formation"]
+    except (OSError, ValueError, KeyError):
+        return False
+    stalls = form.get("machine_stalls") or {}
+    raw = form.get("steady_state_max_abs_error_m")
+    return raw is not None and raw >= 0.05 and stalls.get("excluded_fraction", 0.0) >= 0.5

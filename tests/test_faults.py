@@ -252,7 +252,8 @@ def window_metrics(
     stalls = stall_intervals(frames, reports, t0_ns, settle_s=STALL_SETTLE_S)
     spec = next(iter(configs.values())).scaling
     window = ((start_ns - t0_ns) / NS, (end_ns - t0_ns) / NS)
-    return formation_metrics(frames, edge_list(configs), spec, t0_ns, window, exclude=stalls)
+    # reports= also records the longest stall (and what it explains) in the metrics.
+    return formation_metrics(frames, edge_list(configs), spec, t0_ns, window, exclude=stalls, reports=reports)
 
 
 def window_quantile_m(m: FormationMetrics, q: float = WINDOW_QUANTILE) -> float:
