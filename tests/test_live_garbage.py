@@ -332,7 +332,12 @@ def test_a_heavy_mavlink_flood_leaves_the_formation_flying(live: LiveFleet) -> N
         st = h.status(1)
         print(f"agent 1 after the heavy flood: {st.state if st else '?'} {st.last_error if st else ''}")
         assert st is not None and st.state == "running", (st.state, st.last_error) if st else None
-        assert window_quantile_m(m) < RECONVERGED_TOL_M, describe(m)
+        # The flood (100k datagrams/s from this process) loads the machine itself: a window
+        # that is mostly stalls is judged outside them.
+        if m.stall_excluded_fraction >= 0.5:
+            assert m.steady_state_max_abs_error_m < RECONVERGED_TOL_M, describe(m)
+        else:
+            assert window_quantile_m(m) < RECONVERGED_TOL_M, describe(m)
         live.all_alive()
     finally:
         heal_agents(h, live.t0_ns)

@@ -56,7 +56,13 @@ async def _fly(port: int) -> dict:
         out["start"] = start
         out["end"] = end
         await offboard.stop()
+        # The mode reaches MAVSDK with the next heartbeat: wait for it (a stalled machine delays
+        # it), up to 5 s.
+        deadline = time.monotonic() + 5.0
         out["after_stop"] = await telemetry.flight_mode()
+        while out["after_stop"].name != "HOLD" and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
+            out["after_stop"] = await telemetry.flight_mode()
     return out
 
 
