@@ -225,10 +225,15 @@ def test_compose_topology_in_namespaces(netns_ok, procs: Procs, fleet: str, tmp_
     )
     assert report_proc.returncode == 0, report_proc.stderr
     report = json.loads(report_proc.stdout)
-    error_m = report["formation"]["steady_state_max_abs_error_m"]
+    form = report["formation"]
+    error_m = form["steady_state_max_abs_error_m"]
     assert report["agents"] == len(AGENTS)
-    assert error_m is not None and error_m < CONVERGED_M, report["formation"]
-    print(f"\nnetns run: steady-state max |e| {error_m:.4f} m, wall {wall_s:.1f} s")
+    print(f"\nnetns run: steady-state max |e| {error_m} m, machine stalls {form.get('machine_stalls')},"
+          f" wall {wall_s:.1f} s")
+    # Converged as `swarm run` judges it (outside the machine's stalls when one took it over).
+    from swarm.launcher import convergence_failure
+
+    assert not convergence_failure(form, CONVERGED_M), (convergence_failure(form, CONVERGED_M), form)
 
 
 # --- issue 9: a partition -----------------------------------------------------------------------

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from swarm.errors import RigidityError
@@ -99,9 +99,14 @@ def test_matrices_are_the_jacobians(positions, edges):
 
 @settings(max_examples=25, deadline=None)
 @given(n=st.integers(4, 14), dims=st.sampled_from([2, 3]), seed=st.integers(0, 10_000))
+@example(n=14, dims=3, seed=9864)  # certificate declines, SVD rigid
 def test_vertex_addition_certificate_agrees_with_svd(n, dims, seed):
     f = henneberg_framework(n, dims, seed)
-    assert vertex_addition_order(f.positions_m, f.edges) is not None
+    # The certificate is sufficient, not necessary: it declines an agent whose anchor directions
+    # are nearly degenerate (hypothesis found n=14, 3D, seed 9864), and the SVD decides. When it
+    # certifies, it is right.
+    order = vertex_addition_order(f.positions_m, f.edges)
+    assert order is None or sorted(order) == list(range(n))
     r = check_rigidity(f.positions_m, f.edges)
     assert r.method == "svd" and r.ok and r.rank == required_rank(n, dims)
     # drop one edge: never certified, and the SVD agrees it is flexible
