@@ -394,7 +394,7 @@ def freeze_allowance_m(t_s: np.ndarray, z: np.ndarray, longest_gap_s: float, h_s
     return float(0.5 * np.max(np.linalg.norm(acc, axis=-1)) * longest_gap_s**2)
 
 
-def _stalls(run: RunData, geo: Geometry, abs_e: np.ndarray) -> dict[str, Any]:
+def _stalls(run: RunData, geo: Geometry, worst: np.ndarray) -> dict[str, Any]:
     """Where the machine did not run the loop, and the steady-state error outside it."""
     # Mission time of the stamps: from t0, or (a run without a start command, e.g. swarm sim)
     # the truth's own mission time.
@@ -409,7 +409,7 @@ def _stalls(run: RunData, geo: Geometry, abs_e: np.ndarray) -> dict[str, Any]:
     keep = np.ones(steady_t.size, dtype=bool)
     for a, b, _gap in stalls:
         keep &= ~((steady_t >= a) & (steady_t <= b))
-    worst = abs_e[geo.steady].max(axis=1)
+    worst = worst[geo.steady]  # the per-frame max |e|, in the last half
     longest = max((g for _a, _b, g in stalls), default=0.0)
     st = geo.steady
     return {
@@ -474,7 +474,7 @@ def _formation(run: RunData, geo: Geometry, settle_tol_m: float | None) -> dict[
         "steady_state_max_abs_error_m": float(abs_e[steady].max()),
         # The machine's stalls in the last half: the error outside them, and what the longest
         # freeze explains (the error a shared, overloaded machine adds to the controller's).
-        "machine_stalls": _stalls(run, geo, abs_e),
+        "machine_stalls": _stalls(run, geo, worst),
         "rms_error_m": float(np.sqrt(np.mean(geo.errors[steady] ** 2))),
         "max_abs_error_m": float(abs_e.max()),
         "initial_max_abs_error_m": float(worst[0]),

@@ -33,6 +33,7 @@ from conftest import PY, free_port_base, new_fleet, wait_for
 
 from swarm import keys, report, scaling, transport
 from swarm.errors import WireError
+from swarm.launcher import convergence_failure
 from swarm.messages import (
     AgentConfig,
     AgentState,
@@ -369,6 +370,7 @@ class FormationMetrics:
     centroid_ne_m: np.ndarray  # per frame
     heading_rad: np.ndarray  # unwrapped heading of the formation (from edge 1)
     longest_stall_s: float = 0.0  # of the `reports` stalls overlapping the window
+    machine_stalls: int = 0  # how many of those there are
     freeze_allowance_m: float = 0.0  # the error a freeze that long explains (swarm.report)
     kept: np.ndarray | None = None  # per frame: outside `exclude` and the machine's stalls
 
@@ -387,6 +389,7 @@ def formation_metrics(
     dims: int = 2,
     exclude: Iterable[tuple[float, ...]] = (),
     reports: list[ControlReport] | None = None,
+    settle_s: float = report.STALL_SETTLE_S,
 ) -> FormationMetrics:
     """Formation error and motion from the plant's truth (world NED), over a mission-time window.
 
@@ -396,10 +399,11 @@ def formation_metrics(
     counts the moments the plant did not run for 3 periods (a busy machine: the explanation
     when an error spike shows up). `exclude` (e.g. stall_intervals) leaves frames out of
     steady_state_max_abs_error_m only. With `reports` (the agents' control reports), the
-    machine's stalls (stall_intervals) are left out too, and freeze_allowance_m says how much
+    machine's stalls (stall_intervals, each for settle_s after it) are left out too, and
+    freeze_allowance_m says how much
     error the longest one explains (the raw maximum should stay under 0.05 m plus that).
     """
-    stalls = stall_intervals(frames, reports, t0_ns) if reports is not None else []
+    stalls = stall_intervals(frames, reports, t0_ns, settle_s=settle_s) if reports is not None else []
     stalls = [st for st in stalls if st[1] >= window_s[0] and st[0] <= window_s[1]]
     exclude = [*exclude, *stalls]
     longest = max((g for _a, _b, g in stalls), default=0.0)
@@ -448,6 +452,7 @@ def formation_metrics(
         centroid_ne_m=np.array(centroid),
         heading_rad=heading_u,
         longest_stall_s=longest,
+        machine_stalls=len(stalls),
         freeze_allowance_m=report.freeze_allowance_m(t_s, np.array(zs), longest),
         kept=keep,
     )
@@ -488,11 +493,22 @@ def check_steady_state(m: FormationMetrics, label: str, tol_m: float = 0.05) -> 
         f" rad/s, side {m.side_kept_m.min():.2f}..{m.side_kept_m.max():.2f} m outside stalls"
     )
     print(text)
-    if STRICT or m.raw_steady_state_max_abs_error_m >= tol_m:
-        assert m.stall_excluded_fraction < 0.5, text  # a window mostly of stalls measures nothing
-    assert m.steady_state_max_abs_error_m < tol_m, text
-    assert m.raw_steady_state_max_abs_error_m < tol_m + m.freeze_allowance_m, text
+    # The judgement of `swarm run` (swarm.launcher.convergence_failure), on the truth seen here.
+    why = convergence_failure(
+        {
+            "steady_state_max_abs_error_m": m.raw_steady_state_max_abs_error_m,
+            "machine_stalls": {
+                "count": m.machine_stalls,
+                "longest_s": m.longest_stall_s,
+                "excluded_fraction": m.stall_excluded_fraction,
+                "steady_state_max_abs_error_m_outside": m.steady_state_max_abs_error_m,
+                "freeze_allowance_m": m.freeze_allowance_m,
+            },
+        },
+        tol_m,
+    )
+    assert not why, f"{why}; {text}"
     if STRICT:
-        assert m.raw_steady_state_max_abs_error_m < tol_m, text
+        assert m.raw_steady_state_max_abs_error_m < tol_m and m.stall_excluded_fraction < 0.5, text
     return text
 

@@ -27,6 +27,7 @@ import pytest
 from conftest import Procs, new_fleet
 from harness import FleetHarness
 from test_faults import (
+    MACHINE_FREEZE_S,
     NS,
     SCENARIO,
     Tap,
@@ -39,7 +40,6 @@ from test_faults import (
 pytestmark = pytest.mark.slow
 
 INJECTED_TOL_M = 0.1
-MACHINE_FREEZE_S = 0.3  # a stall this long (plus 50 ms of delay) ages states to the 0.5 s timeout
 WINDOW_S = 6.0
 DROP_RATIO = 0.2
 DELAY_MS = 50.0

@@ -50,7 +50,6 @@ from harness import (
     design_angular_velocity,
     formation_metrics,
     max_edge_errors,
-    stall_intervals,
 )
 
 from swarm import keys, scaling, transport
@@ -89,6 +88,9 @@ RECONVERGED_TOL_M = 0.1
 RECONVERGED_HOLD_S = 1.0
 STILL_M_S = 0.05  # horizontal speed under which a vehicle counts as holding
 STALL_SETTLE_S = 0.5
+# A stall this long ages states most of the way to the 0.5 s neighbour timeout: agents may hold
+# on stale states (as they must), and a window holding it measures the machine, not a fault.
+MACHINE_FREEZE_S = 0.3
 BACK_SETTLE_S = 3.0  # > the agent's MODE_GRACE_S (2.5 s) for a vehicle that left OFFBOARD
 SELF_HEAL_S = 15.0  # an agent in error must be back by itself within this (it retries every 3 s)
 # Windows are judged on the 90th percentile of the per-frame max |e|, not on the maximum: on a
@@ -249,11 +251,10 @@ def window_metrics(
 
     frames = tap.truth(start_ns - NS)
     reports = [r for r in tap.controls(since_ns=start_ns - NS) if ids is None or r.agent_id in ids]
-    stalls = stall_intervals(frames, reports, t0_ns, settle_s=STALL_SETTLE_S)
     spec = next(iter(configs.values())).scaling
     window = ((start_ns - t0_ns) / NS, (end_ns - t0_ns) / NS)
-    # reports= also records the longest stall (and what it explains) in the metrics.
-    return formation_metrics(frames, edge_list(configs), spec, t0_ns, window, exclude=stalls, reports=reports)
+    return formation_metrics(frames, edge_list(configs), spec, t0_ns, window, reports=reports,
+                             settle_s=STALL_SETTLE_S)
 
 
 def window_quantile_m(m: FormationMetrics, q: float = WINDOW_QUANTILE) -> float:

@@ -12,6 +12,8 @@ import pytest
 from conftest import PY, REPO, free_port_base, new_fleet, wait_for
 from harness import STRICT
 
+from swarm.launcher import convergence_failure
+
 pytestmark = pytest.mark.slow
 
 
@@ -29,14 +31,11 @@ def test_run_converges_and_writes_the_run_directory(paper_run):
     form = report["formation"]
     stalls = form["machine_stalls"]
     print(f"steady-state max |e| {form['steady_state_max_abs_error_m']:.4f} m, machine stalls {stalls}")
-    # Outside the machine's stalls the acceptance; inside, no more than the freeze explains
-    # (a window mostly of stalls measures nothing, unless the raw maximum meets it anyway).
-    if STRICT or form["steady_state_max_abs_error_m"] >= 0.05:
-        assert stalls["excluded_fraction"] < 0.5
-    assert stalls["steady_state_max_abs_error_m_outside"] < 0.05
-    assert form["steady_state_max_abs_error_m"] < 0.05 + stalls["freeze_allowance_m"]
+    # The acceptance (0.05 m) judged as swarm run judges its own tolerance: outside the machine's
+    # stalls when a freeze took the raw maximum over it, no more inside than the freeze explains.
+    assert not convergence_failure(form, 0.05), convergence_failure(form, 0.05)
     if STRICT:
-        assert form["steady_state_max_abs_error_m"] < 0.05
+        assert form["steady_state_max_abs_error_m"] < 0.05 and stalls["excluded_fraction"] < 0.5
     ang = report["formation"]["angular_velocity_rad_s"]
     # constant mu_omega under scaling spins at w / (1 + s(t)) (NOTES.md item 7): compare means
     assert ang["measured"] == pytest.approx(ang["expected_mean"], rel=0.02)
@@ -132,8 +131,6 @@ def test_secure_tls_run_flies_through_the_acl_router_with_signed_mavlink(tmp_pat
 
 
 def test_convergence_is_judged_outside_the_machines_stalls():
-    from swarm.launcher import convergence_failure
-
     def form(raw, outside=None, count=0, fraction=0.0, allowance=0.0, longest=0.0):
         return {"steady_state_max_abs_error_m": raw, "machine_stalls": {
             "count": count, "steady_state_max_abs_error_m_outside": outside, "excluded_fraction": fraction,

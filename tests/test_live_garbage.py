@@ -37,6 +37,7 @@ from garbage import spray_garbage
 from harness import FleetHarness
 from test_faults import (
     CLEAN_TOL_M,
+    MACHINE_FREEZE_S,
     NS,
     SCENARIO,
     Tap,
@@ -58,7 +59,6 @@ MIXED_RATE_PER_S = 3000.0  # 60 bad datagrams per telemetry packet of the vehicl
 FLOOD_S = 1.5
 MODERATE_FLOOD_PER_S = 10_000.0
 HEAVY_FLOOD_PER_S = 100_000.0
-MACHINE_FREEZE_S = 0.3  # a stall this long ages states most of the way to the 0.5 s timeout
 
 
 @dataclass
@@ -83,8 +83,7 @@ class LiveFleet:
             # on stale states, as they must, and the window measures the machine. Insist on
             # what must follow instead: every agent back in the mission and reconverged.
             print(f"{label}: the machine froze {m.longest_stall_s:.2f} s: waiting for the fleet to recover")
-            wait_for(lambda: {st.state for st in self.statuses_after(time.time_ns()).values()} == {"running"},
-                     20, "every agent running again after the freeze")
+            self.wait_all_running("every agent running again after the freeze")
             wait_reconverged(self.tap, self.h.configs, self.t0_ns, time.time_ns(), 30,
                              f"reconvergence after the freeze ({label})")
             return window_quantile_m(m)
@@ -96,6 +95,11 @@ class LiveFleet:
         wait_for(lambda: all((st := self.h.status(i)) is not None and st.stamp_ns > since_ns
                              for i in self.h.ids), 10, "fresh statuses")
         return {i: self.h.status(i) for i in self.h.ids}  # type: ignore[misc]
+
+    def wait_all_running(self, what: str, timeout_s: float = 20.0) -> None:
+        """Until a fresh status of every agent says running (one that held resumes by itself)."""
+        wait_for(lambda: {st.state for st in self.statuses_after(time.time_ns()).values()} == {"running"},
+                 timeout_s, what)
 
     def all_alive(self) -> None:
         """Every process but the recorder (judged on its own by the last test) still runs."""
@@ -158,8 +162,7 @@ def test_garbage_on_every_key_is_counted_dropped_and_harmless(live: LiveFleet) -
     live.all_alive()
     wait_for(lambda: time.time_ns() > spray_end + NS, 5, "the last garbage to be handled")
     # Every agent running (one that held through a machine freeze resumes by itself).
-    wait_for(lambda: {st.state for st in live.statuses_after(time.time_ns()).values()} == {"running"},
-             20, "every agent running after the spray")
+    live.wait_all_running("every agent running after the spray")
     after = live.statuses_after(time.time_ns())
 
     cmd_key = keys.fleet_cmd(h.fleet)
