@@ -438,6 +438,7 @@ class Plant:
         if not queued:
             return
         self.counters.bump("catch_ups")
+        self.counters.bump("late_datagrams", len(queued))
         queued.sort(key=lambda q: q[0])
         for ts, i, data, addr in queued:
             ts = min(ts, now)
@@ -474,6 +475,7 @@ class Plant:
         step_ns = self._step_ns
         for ts, data, addr in self._read(i):
             if ts >= self._next_step + step_ns:
+                self.counters.bump("late_datagrams")
                 self._advance_to(ts)  # arrived while this loop was late: integrate up to it
             self._handle(i, data, addr, ts)
 

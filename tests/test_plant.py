@@ -365,4 +365,6 @@ def test_a_stalled_plant_applies_queued_setpoints_at_their_arrival(stack, tmp_pa
     status = plant.status()
     assert status["autopilot"].get("offboard_loss", 0) == 0
     assert status["modes"] == {"OFFBOARD": 1}
-    assert status["counters"].get("catch_ups", 0) >= 1
+    # Applied late, at their arrival: by the drain of every socket after a late wake-up, or (one
+    # vehicle, woken inside select) by the socket read itself.
+    assert status["counters"].get("late_datagrams", 0) >= 1
