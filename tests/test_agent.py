@@ -297,12 +297,17 @@ def test_initial_headings_do_not_change_the_formation_motion(paper, turned):
     a, b = paper.metrics, turned.metrics
     check_steady_state(b, "other headings")
     assert abs(b.angular_velocity_rad_s - a.angular_velocity_rad_s) <= 0.02 * abs(a.angular_velocity_rad_s)
-    sa, sb = a.side_kept_m, b.side_kept_m  # a freeze bends the side like any edge: outside them
-    assert abs(sb.min() - sa.min()) < 0.1 and abs(sb.max() - sa.max()) < 0.1
     # The same motion in the world, not only the same numbers: the same heading, and the same
     # centroid path up to what the asynchronous start transient (3 m perturbations corrected
     # at up to c * 3 = 15 m/s) leaves; a heading leaking into the law would differ by metres.
     t = np.linspace(*WINDOW, 200)
+    # The same breathing: the sides agree at every instant both runs measured outside the
+    # machine's stalls (a freeze bends the side like any edge; extremes taken over different
+    # frames would compare different moments of the breath).
+    both = (np.interp(t, a.t_s, a.kept.astype(float)) > 0.999) & (np.interp(t, b.t_s, b.kept.astype(float)) > 0.999)
+    side_gap = float(np.max(np.abs(np.interp(t, a.t_s, a.side_m) - np.interp(t, b.t_s, b.side_m))[both]))
+    print(f"sides differ by at most {side_gap:.3f} m at {both.sum()} common instants outside stalls")
+    assert both.sum() > 50 and side_gap < 0.1
     centroid_gap = max(
         np.max(np.abs(np.interp(t, a.t_s, a.centroid_ne_m[:, k]) - np.interp(t, b.t_s, b.centroid_ne_m[:, k])))
         for k in (0, 1)
