@@ -18,7 +18,7 @@ services:
 
   recorder:
     <<: *swarm
-    command: ["python", "-m", "swarm.cli", "record", "--fleet", "demo", "--out", "/runs/run.mcap",
+    command: ["python", "-m", "swarm", "record", "--fleet", "demo", "--out", "/runs/run.mcap",
               "--scenario", "scenarios/paper_square.toml",
               "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--no-scouting"]
     volumes: ["runs:/runs"]

@@ -19,9 +19,8 @@ import sys
 import threading
 
 from agent_proc.agent import AgentOptions, run_agent
-from swarm import transport
 from swarm.errors import SwarmError
-from swarm.mavlink_bridge import (
+from swarm.mavlink.link import (
     DEFAULT_AGENT_PORT_BASE,
     DEFAULT_PLANT_PORT_BASE,
     default_connection,
@@ -29,6 +28,7 @@ from swarm.mavlink_bridge import (
     load_key,
     parse_out,
 )
+from swarm.net import transport
 
 __all__ = ["main", "build_parser", "options_from_args"]
 

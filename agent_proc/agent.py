@@ -36,10 +36,10 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from agent_proc.lifecycle import OFFBOARD_PHASES, Phase, refusal
-from swarm import control, keys, transport
 from swarm.clock import NS_PER_S, Clock, WallClock
 from swarm.errors import SwarmError, VehicleError, WireError
-from swarm.mavlink_bridge import VehicleLink, VehicleState
+from swarm.formation import control
+from swarm.mavlink.link import VehicleLink, VehicleState
 from swarm.messages import (
     AgentConfig,
     AgentState,
@@ -50,6 +50,7 @@ from swarm.messages import (
     LoopTiming,
     decode,
 )
+from swarm.net import keys, transport
 
 __all__ = ["AgentOptions", "Agent", "run_agent", "OnExit"]
 

@@ -6,7 +6,7 @@
 - rigidity check of the same frameworks (the scenario validation's cost);
 - simulation speed (simulated seconds per wall second) for n = 4 (the paper's square), 100 and
   1,000 (Henneberg frameworks), continuous (DOP853, rtol 1e-10) and sampled (50 Hz ZOH).
-Frameworks come from swarm.graph.henneberg_framework (minimally rigid, fixed seeds); generation
+Frameworks come from swarm.formation.graph.henneberg_framework (minimally rigid, fixed seeds); generation
 time is not counted.
 
     python -m bench.bench_design [--agents 100,1000,10000] [--kernel-limit 60] [--sim-agents 4,100,1000]
@@ -24,11 +24,11 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bench.common import emit, write_results  # noqa: E402
-from swarm.design import design_parameters  # noqa: E402
-from swarm.graph import henneberg_framework  # noqa: E402
-from swarm.rigidity import check_rigidity  # noqa: E402
-from swarm.scenario import bundled, henneberg_scenario_toml, load_scenario, parse_scenario  # noqa: E402
-from swarm.sim import simulate  # noqa: E402
+from swarm.formation.design import design_parameters  # noqa: E402
+from swarm.formation.graph import henneberg_framework  # noqa: E402
+from swarm.formation.rigidity import check_rigidity  # noqa: E402
+from swarm.formation.scenario import bundled, henneberg_scenario_toml, load_scenario, parse_scenario  # noqa: E402
+from swarm.formation.sim import simulate  # noqa: E402
 
 __all__ = ["main", "time_design", "time_simulation"]
 

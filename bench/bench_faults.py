@@ -1,12 +1,12 @@
 """Faults: the numbers of the faults issue, measured on real fleets of the paper's square.
 
-Every run is what `swarm run` starts (swarm.launcher.plan_commands: recorder, SITL plant,
+Every run is what `swarm run` starts (swarm.commands.run.plan_commands: recorder, SITL plant,
 4 agents, `swarm-ground run`), plus one Zenoh session here that watches the plant's truth,
 the agents' control reports and statuses and their liveliness tokens. Two kinds of rows:
 
 steady_state (one per mode and repeat): clean, 20% receive-side state loss
   (`--fault-drop 0.2`) and 50 ms added delay (`--fault-delay-ms 50`) on every agent; a
-  mission of --duration seconds; from the recording, swarm.report's
+  mission of --duration seconds; from the recording, swarm.recording.report's
   formation.steady_state_max_abs_error_m and rms_error_m (last half of the mission); from the
   live truth, the p50/p90 of the per-frame max |e| over the same half (robust to the box's
   scheduler stalls, which set the maximum on a loaded machine); the control reports' data age.
@@ -71,9 +71,9 @@ class Fleet:
     """One run (recorder, plant, agents, ground station `run`) and a watching session."""
 
     def __init__(self, out: Path, mission_s: float, agent_args: list[str] | None = None) -> None:
-        from swarm.design import design_formation
-        from swarm.plan import make_agent_configs
-        from swarm.scenario import load_scenario
+        from swarm.formation.design import design_formation
+        from swarm.formation.plan import make_agent_configs
+        from swarm.formation.scenario import load_scenario
 
         self.out = out
         self.logs = out / "logs"
@@ -101,8 +101,8 @@ class Fleet:
 
     def argv(self) -> dict[str, list[str]]:
         from sitl_plant.testing import free_udp_base
-        from swarm import transport
-        from swarm.launcher import RunPlan, plan_commands
+        from swarm.commands.run import RunPlan, plan_commands
+        from swarm.net import transport
 
         base = free_udp_base(8)
         plan = RunPlan(
@@ -150,7 +150,7 @@ class Fleet:
         return self
 
     def _start(self) -> None:
-        from swarm import keys, transport
+        from swarm.net import keys, transport
 
         self.session = transport.open_session(transport.ZenohOptions())
         s, f = self.session, self.fleet
@@ -244,8 +244,8 @@ class Fleet:
 
     def heal(self, agent: int) -> None:
         """Take an agent out of "error" back into the mission: takeoff, ready, start(t0)."""
-        from swarm import transport
         from swarm.messages import FleetCommand
+        from swarm.net import transport
 
         def command(kind: str, t0_ns: int | None = None) -> None:
             cmd = FleetCommand(cmd_id=uuid.uuid4().hex, kind=kind, issued_ns=time.time_ns(),  # type: ignore[arg-type]
@@ -261,7 +261,7 @@ class Fleet:
 
     def errors(self, frames: list[Any]) -> tuple[np.ndarray, np.ndarray]:
         """(stamp ns, max over edges |e_k|) per truth frame, sorted."""
-        from swarm import scaling
+        from swarm.formation import scaling
 
         rows = []
         for fr in frames:
@@ -326,7 +326,7 @@ def _s(a_ns: int | None, b_ns: int) -> float | None:
 
 def steady_state_row(mode: str, duration_s: float, out: Path) -> dict[str, Any]:
     """One mission of duration_s with the mode's agent flags; the report's and our numbers."""
-    from swarm.report import build_report
+    from swarm.recording.report import build_report
 
     with Fleet(out, duration_s, MODES[mode]) as fl:
         _wait(lambda: fl.children["ground"].poll() is not None, duration_s + 120, "the mission end")
@@ -466,7 +466,7 @@ def _recorder_sigkill(fl: Fleet) -> dict[str, Any]:
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait(10)
     mcap = fl.out / "run.mcap"
-    done = subprocess.run(["nice", "-n", "10", PY, "-m", "swarm.cli", "recover", str(mcap)],
+    done = subprocess.run(["nice", "-n", "10", PY, "-m", "swarm", "recover", str(mcap)],
                           cwd=REPO, capture_output=True, text=True, timeout=300)
     row: dict[str, Any] = {"kind": "process", "fault": "recorder_sigkill", "recover_exit": done.returncode}
     if done.returncode == 0:

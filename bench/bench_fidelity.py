@@ -2,10 +2,10 @@
 control rate, and `swarm run` (real processes), each compared with the continuous-time run.
 
 Every row goes through its own run directory (run.mcap -> report.json), so the steady-state
-max |e| of each is computed by the same code (swarm.report, truth over the last half of the
+max |e| of each is computed by the same code (swarm.recording.report, truth over the last half of the
 mission). The trajectory differences compare each recording's truth with the continuous-time
 solution at the recording's own mission times (the reference is solved in-process with the
-same swarm.sim.simulate, sampled at 500 Hz and interpolated with its velocities):
+same swarm.formation.sim.simulate, sampled at 500 Hz and interpolated with its velocities):
 - edge lengths: max over time and edges of | ||z_k|| - ||z_k||_continuous | (frame-free);
 - positions: max / rms over time and agents of ||p_i - p_i,continuous|| in the scenario frame
   (x = north, y = east; the plant starts each vehicle at the scenario's initial position, so
@@ -54,7 +54,7 @@ REQUIRED_KEYS = (
 
 
 def _sim(scenario: Path, out: Path, mode: str, rate_hz: float, duration_s: float, age_s: float = 0.0) -> None:
-    argv = [PY, "-m", "swarm.cli", "sim", str(scenario), "--out", str(out), "--mode", mode]
+    argv = [PY, "-m", "swarm", "sim", str(scenario), "--out", str(out), "--mode", mode]
     argv += ["--duration", f"{duration_s!r}"]
     if mode == "sampled":
         argv += ["--rate", f"{rate_hz!r}", "--measurement-age", f"{age_s!r}"]
@@ -69,7 +69,7 @@ class _Reference:
     def __init__(self, scenario, duration_s: float) -> None:
         from scipy.interpolate import CubicHermiteSpline
 
-        from swarm.sim import simulate
+        from swarm.formation.sim import simulate
 
         res = simulate(scenario, "continuous", duration_s=duration_s, sample_hz=REFERENCE_HZ)
         n, m = res.positions_m.shape[1:]
@@ -95,7 +95,7 @@ def _scenario_frame(truth_ned: np.ndarray, dims: int, altitude_m: float) -> np.n
 
 def compare(mcap: Path, scenario, ref: _Reference) -> dict[str, Any]:
     """Edge-length and position differences of a recording's truth from the reference."""
-    from swarm.report import load_run
+    from swarm.recording.report import load_run
 
     run = load_run(mcap)
     t = run.truth_t
@@ -132,8 +132,8 @@ def compare(mcap: Path, scenario, ref: _Reference) -> dict[str, Any]:
 def _initial_offset_m(mcap: Path, scenario) -> float | None:
     """max over agents of the horizontal distance between where the vehicles were at the start
     command (the last truth frame before t0) and the scenario's initial positions."""
-    from swarm.mcap_io import iter_records
     from swarm.messages import TruthFrame, decode
+    from swarm.recording.mcap_io import iter_records
 
     before = None
     for rec in iter_records(mcap, lambda topic: topic.endswith("/plant/truth")):
@@ -162,7 +162,7 @@ def _row(mode: str, label: str, rate_hz: float | None, out: Path, scenario, ref:
         "rate_hz": rate_hz,
         "steady_state_max_abs_error_m": form["steady_state_max_abs_error_m"],
         "rms_error_m": form["rms_error_m"],
-        # outside the 0.3 s after each machine stall (swarm.report formation.machine_stalls)
+        # outside the 0.3 s after each machine stall (swarm.recording.report formation.machine_stalls)
         "steady_state_max_abs_error_m_outside_stalls": (form.get("machine_stalls") or {}).get(
             "steady_state_max_abs_error_m_outside"
         ),
@@ -186,7 +186,7 @@ def bench_fidelity(
     emit_json: bool | None = None,
 ) -> list[dict[str, Any]]:
     """The fidelity rows (continuous, sampled, run, sampled + the run's data age)."""
-    from swarm.scenario import load_scenario
+    from swarm.formation.scenario import load_scenario
 
     base_scenario = load_scenario(scenario_path)
     duration_s = float(duration_s if duration_s is not None else base_scenario.duration_s)

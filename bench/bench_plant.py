@@ -29,8 +29,8 @@ import numpy as np  # noqa: E402
 import psutil  # noqa: E402
 
 from bench.common import emit, write_results  # noqa: E402
-from sitl_plant import wire  # noqa: E402
 from sitl_plant.testing import PlantProcess, free_udp_base  # noqa: E402
+from swarm.mavlink import codec  # noqa: E402
 
 __all__ = ["main", "count_local_position"]
 
@@ -42,9 +42,9 @@ def count_local_position(data: bytes) -> int:
     n = len(data)
     pos = 0
     count = 0
-    while pos + 12 <= n and data[pos] == wire.MAGIC_V2:
+    while pos + 12 <= n and data[pos] == codec.MAGIC_V2:
         plen = data[pos + 1]
-        signed = data[pos + 2] & wire.IFLAG_SIGNED
+        signed = data[pos + 2] & codec.IFLAG_SIGNED
         if data[pos + 7] == _LOCAL_POSITION_NED and data[pos + 8] == 0 and data[pos + 9] == 0:
             count += 1
         pos += 12 + plen + (13 if signed else 0)
@@ -92,8 +92,8 @@ def run_one(vehicles: int, seconds: float, telemetry_hz: float, setpoint_hz: flo
     setpoints = []
     if setpoint_hz > 0:
         for i in range(vehicles):
-            p = wire.Packer(255, 190)
-            sp = wire.spec("SET_POSITION_TARGET_LOCAL_NED")
+            p = codec.Packer(255, 190)
+            sp = codec.spec("SET_POSITION_TARGET_LOCAL_NED")
             payload = sp.pack({"target_system": i + 1, "target_component": 1, "coordinate_frame": 8, "type_mask": 1479, "vx": 0.0})
             setpoints.append((p, sp, payload, ("127.0.0.1", base + vehicles + i)))
     try:

@@ -31,8 +31,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bench.common import emit, write_results  # noqa: E402
-from swarm import keys  # noqa: E402
-from swarm.mcap_io import RunWriter, summarize  # noqa: E402
+from swarm.net import keys  # noqa: E402
+from swarm.recording.mcap_io import RunWriter, summarize  # noqa: E402
 
 PY = sys.executable
 AGENTS_PER_PUBLISHER = 50
@@ -41,7 +41,7 @@ AGENTS_PER_PUBLISHER = 50
 _PUB_CODE = r"""
 import json, math, signal, sys, threading, time
 sys.setswitchinterval(0.0005)
-from swarm import keys, transport
+from swarm.net import keys, transport
 from swarm.messages import (AgentState, ControlReport, EdgeReport, LoopTiming, NeighbourInput,
                             encode)
 fleet, first, count, rate, seconds = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4]), float(sys.argv[5])
@@ -91,7 +91,7 @@ print("SENT " + json.dumps({"sent": sent, "seconds": elapsed}), flush=True)
 # The floor: a subscriber that only counts (what Zenoh + the publishers lose without a recorder).
 _COUNT_CODE = r"""
 import json, signal, sys, threading, time, zenoh
-from swarm import keys, transport
+from swarm.net import keys, transport
 fleet = sys.argv[1]
 stop = threading.Event()
 signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -123,7 +123,7 @@ def bench_throughput(
     if handler == "count":
         argv = [PY, "-c", _COUNT_CODE, fleet]
     else:
-        argv = [PY, "-m", "swarm.cli", "record", "--fleet", fleet, "--out", str(out), "--json"]
+        argv = [PY, "-m", "swarm", "record", "--fleet", fleet, "--out", str(out), "--json"]
         argv += ["--handler", handler]
     rec = subprocess.Popen(
         argv,
@@ -307,7 +307,7 @@ def bench_writer(n: int = 100_000) -> dict:
         elapsed = time.perf_counter() - t0
         t1 = time.perf_counter()
         read = sum(1 for _ in summarize(path).channels)
-        from swarm.mcap_io import iter_messages
+        from swarm.recording.mcap_io import iter_messages
 
         count = sum(1 for _ in iter_messages(path))
         read_s = time.perf_counter() - t1

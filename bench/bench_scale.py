@@ -2,18 +2,18 @@
 
 Each configuration is one real run on this machine: the recorder, the SITL plant and one agent
 process per vehicle, started with the exact command lines `swarm run` uses
-(swarm.launcher.plan_commands), but without the ground station's live monitor: the mission is
+(swarm.commands.run.plan_commands), but without the ground station's live monitor: the mission is
 driven by one-shot ground station commands (`upload`, `start`, then `stop` after the
 duration), so nothing but the fleet itself runs during the measurement. `--orchestrate
 launcher` runs `swarm run` instead (monitor included) for comparison.
 
 Scenarios: 4 agents fly the paper's square (scenarios/paper_square.toml); larger fleets fly a
-generated minimally rigid formation (swarm.scenario.henneberg_scenario_toml: Henneberg type-I,
+generated minimally rigid formation (swarm.formation.scenario.henneberg_scenario_toml: Henneberg type-I,
 jittered 10 m grid, so d* is mostly 10-15 m) that spins about its centroid at --omega rad/s,
 from a small --perturbation. The scenario file is written with the wanted [agents] rate_hz.
 
 Measured per run:
-- from the recording (swarm.report.build_report): per-agent control rate (min, median),
+- from the recording (swarm.recording.report.build_report): per-agent control rate (min, median),
   deadline-miss ratio, data age, neighbour age, recorder gaps by sequence number, steady-state
   max |e| from the plant's truth (last half of the mission);
 - neighbour-state-to-setpoint latency: for every control report and every neighbour it used,
@@ -121,7 +121,7 @@ def scenario_text(
     formation "auto": the paper's square for 4 agents, else a Henneberg formation; "henneberg":
     always generated; a path: that file (n_agents must match) with rate and duration replaced.
     """
-    from swarm.scenario import bundled, henneberg_scenario_toml
+    from swarm.formation.scenario import bundled, henneberg_scenario_toml
 
     if formation == "auto" and n_agents == 4:
         formation = str(bundled("paper_square.toml"))
@@ -363,7 +363,7 @@ _control_dec = msgspec.json.Decoder(_Control)
 def control_latencies(mcap: Path) -> dict[str, Any]:
     """Neighbour-state-to-setpoint latency over the mission: for every control report and every
     neighbour state it used, (control instant + compute time) - the state's stamp."""
-    from swarm.mcap_io import iter_records
+    from swarm.recording.mcap_io import iter_records
 
     lat_ms: list[float] = []
     holding = reports = 0
@@ -468,8 +468,8 @@ def _signal_group(proc: subprocess.Popen, sig: int) -> None:
 
 
 def _wait_alive(children: _Children, fleet: str, role: str, ids: set[str] | None, timeout_s: float) -> None:
-    from swarm import transport
     from swarm.errors import LaunchError
+    from swarm.net import transport
 
     # Not `with`: under a saturated CPU the close can time out (zenoh.ZError) after the wait
     # succeeded; that must not fail the run.
@@ -533,9 +533,9 @@ def _direct(
     """Recorder, plant, agents as `swarm run` starts them; the mission by one-shot ground
     commands (no monitor). Sets result.startup_s (first child to every agent alive) and
     result.upload_attempts."""
-    from swarm import transport
+    from swarm.commands.run import RunPlan, plan_commands
     from swarm.errors import LaunchError
-    from swarm.launcher import RunPlan, plan_commands
+    from swarm.net import transport
 
     plan = RunPlan(
         scenario=scenario_path,
@@ -598,7 +598,7 @@ def _launcher(
     ports: tuple[int, int], timeout_s: float,
 ) -> None:
     """`swarm run` as one child (ground station monitor included)."""
-    argv = [PY, "-m", "swarm.cli", "run", str(scenario_path), "--out", str(out / "launcher")]
+    argv = [PY, "-m", "swarm", "run", str(scenario_path), "--out", str(out / "launcher")]
     argv += ["--duration", f"{duration_s:g}", "--fleet", fleet]
     argv += ["--agent-port-base", str(ports[0]), "--plant-port-base", str(ports[1])]
     argv += ["--converge-tol", "1e9"]  # convergence is judged here, from the report
@@ -636,8 +636,8 @@ def run_fleet(
     """One real run; every process it starts is stopped before it returns."""
     from sitl_plant.testing import free_udp_base
     from swarm.errors import SwarmError
-    from swarm.report import build_report
-    from swarm.scenario import load_scenario
+    from swarm.formation.scenario import load_scenario
+    from swarm.recording.report import build_report
 
     scenario = load_scenario(scenario_path)
     fleet = fleet or f"bs{os.getpid()}_{n_agents}_{uuid.uuid4().hex[:6]}"
@@ -749,7 +749,7 @@ def scale_row(
         "plant_counters": run.plant_counters,
         "steady_state_max_abs_error_m": _get(rep, "formation", "steady_state_max_abs_error_m"),
         "rms_error_m": _get(rep, "formation", "rms_error_m"),
-        # The machine's stalls (swarm.report): the error outside them, and what they explain.
+        # The machine's stalls (swarm.recording.report): the error outside them, and what they explain.
         "steady_state_max_abs_error_m_outside_stalls": _get(
             rep, "formation", "machine_stalls", "steady_state_max_abs_error_m_outside"
         ),
@@ -776,8 +776,8 @@ def _judge(row: dict[str, Any], n_agents: int, rate_hz: float, tol_m: float) -> 
         and rate_min is not None and rate_min >= 0.99 * rate_hz
         and miss is not None and miss < 0.01
     )
-    # As swarm run judges it: outside the machine's stalls (swarm.launcher.convergence_failure).
-    from swarm.launcher import convergence_failure
+    # As swarm run judges it: outside the machine's stalls (swarm.commands.run.convergence_failure).
+    from swarm.commands.run import convergence_failure
 
     form = {"steady_state_max_abs_error_m": err, "machine_stalls": row.get("machine_stalls")}
     row["converged"] = bool(err is not None and not convergence_failure(form, tol_m))
@@ -821,7 +821,7 @@ def bench_config(
     fleet_prefix: str = "bs",
 ) -> dict[str, Any]:
     """One configuration (size x rate), repeated; returns its row (medians when repeat > 1)."""
-    from swarm.scenario import parse_scenario
+    from swarm.formation.scenario import parse_scenario
 
     keep = runs_dir is not None
     base = Path(runs_dir) if keep else Path(tempfile.mkdtemp(prefix="bench_scale_"))

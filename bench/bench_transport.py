@@ -24,13 +24,13 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bench.common import emit, percentiles, write_results  # noqa: E402
-from swarm import keys, transport  # noqa: E402
 from swarm.messages import AgentState, decode  # noqa: E402
+from swarm.net import keys, transport  # noqa: E402
 
 _PUB_CODE = r"""
 import sys, time, threading, signal
 sys.setswitchinterval(0.0005)
-from swarm import keys, transport
+from swarm.net import keys, transport
 from swarm.messages import AgentState
 fleet, first, count, rate = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
 stop = threading.Event()
@@ -117,7 +117,7 @@ def bench_fanin(publishers: int, seconds: float, rate_hz: float = 50.0) -> dict:
 
 _ECHO_ZENOH = r"""
 import sys, threading, signal
-from swarm import transport
+from swarm.net import transport
 fleet = sys.argv[1]
 stop = threading.Event()
 signal.signal(signal.SIGTERM, lambda *_: stop.set())

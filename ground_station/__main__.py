@@ -9,8 +9,8 @@ from pathlib import Path
 from ground_station.app import COMMANDS, EXIT_INTERRUPTED, SCENARIO_REQUIRED, GroundOptions, execute
 from ground_station.results import EXIT_CODES_HELP, EXIT_USAGE, exit_code_of
 from ground_station.station import DEFAULT_RETRIES, DEFAULT_TIMEOUT_S
-from swarm import keys, transport
 from swarm.errors import SwarmError
+from swarm.net import keys, transport
 
 __all__ = ["main", "build_parser"]
 

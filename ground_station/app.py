@@ -49,7 +49,7 @@ from ground_station.station import (
 )
 from swarm.clock import NS_PER_S
 from swarm.messages import AgentConfig
-from swarm.transport import ZenohOptions
+from swarm.net.transport import ZenohOptions
 
 __all__ = [
     "COMMANDS",

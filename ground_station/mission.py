@@ -12,9 +12,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from swarm import keys
 from swarm.errors import DesignError, ScenarioError
 from swarm.messages import AgentConfig, DesignRecord
+from swarm.net import keys
 
 __all__ = ["Mission", "prepare_mission", "new_config_id", "edge_table"]
 
@@ -53,9 +53,9 @@ def edge_table(record: DesignRecord) -> dict[int, tuple[int, int, float]]:
 
 def _formation_core() -> tuple[Any, Any, Any, Any]:
     # Imported lazily: `swarm-ground stop` and `monitor` work without the formation core.
-    from swarm.design import design_formation
-    from swarm.plan import make_agent_configs, make_design_record
-    from swarm.scenario import load_scenario
+    from swarm.formation.design import design_formation
+    from swarm.formation.plan import make_agent_configs, make_design_record
+    from swarm.formation.scenario import load_scenario
 
     return load_scenario, design_formation, make_design_record, make_agent_configs
 

@@ -19,7 +19,6 @@ from typing import IO, Any
 import numpy as np
 
 from ground_station.results import format_table
-from swarm import keys, transport
 from swarm.clock import NS_PER_S
 from swarm.messages import (
     AgentState,
@@ -28,6 +27,7 @@ from swarm.messages import (
     DesignRecord,
     TruthFrame,
 )
+from swarm.net import keys, transport
 
 __all__ = [
     "AgentView",

@@ -44,10 +44,10 @@ from ground_station.results import (
     UploadResult,
     id_list,
 )
-from swarm import keys, transport
 from swarm.clock import NS_PER_S, Clock, WallClock
 from swarm.errors import NoAgentError, TransportError
 from swarm.messages import AgentConfig, AgentStatus, DesignRecord, FleetCommand
+from swarm.net import keys, transport
 
 __all__ = [
     "GroundStation",

@@ -37,7 +37,7 @@ def _origin(text: str) -> Geodetic:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from swarm.transport import add_zenoh_args
+    from swarm.net.transport import add_zenoh_args
 
     p = argparse.ArgumentParser(
         prog="swarm-plant",
@@ -85,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def config_from_args(args: argparse.Namespace) -> PlantConfig:
-    from swarm.transport import ZenohOptions
+    from swarm.net.transport import ZenohOptions
 
     vehicles = args.vehicles
     if vehicles is None:

@@ -3,7 +3,7 @@
 One thread, one selector over one nonblocking UDP socket per vehicle:
 - integration of every vehicle at `rate_hz` (vectorized numpy, fleet.Fleet.step);
 - telemetry at `telemetry_hz`: LOCAL_POSITION_NED, GLOBAL_POSITION_INT and ATTITUDE, framed by
-  sitl_plant.wire (struct + C CRC, no pymavlink object on the hot path) and sent as one
+  swarm.mavlink.codec (struct + C CRC, no pymavlink object on the hot path) and sent as one
   datagram per vehicle and destination (`bundle`; MAVLink over UDP may carry several packets in
   a datagram and pymavlink/MAVSDK parse them; bundle=False sends one packet per datagram);
 - at 1 Hz: HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE, GPS_RAW_INT, BATTERY_STATUS,
@@ -35,13 +35,13 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from sitl_plant import wire
 from sitl_plant.fleet import CommandIn, Fleet, FleetParams, Mode
-from swarm import keys
 from swarm.clock import NS_PER_S, Clock, WallClock
 from swarm.errors import ScenarioError, VehicleError
 from swarm.geo import Geodetic, ned_to_geodetic
+from swarm.mavlink import codec
 from swarm.messages import FleetCommand, TruthFrame, TruthVehicle
+from swarm.net import keys
 
 __all__ = ["PlantConfig", "Plant", "initial_conditions", "grid_positions", "STATUS_TAG", "READY_TAG"]
 
@@ -55,20 +55,20 @@ _LOCAL = struct.Struct("<Iffffff")
 _GLOBAL = struct.Struct("<IiiiihhhH")
 _ATTITUDE = struct.Struct("<Iffffff")
 _ID_LOCAL, _ID_GLOBAL, _ID_ATTITUDE = 32, 33, 30
-_CRC_LOCAL = wire.spec(_ID_LOCAL).crc_extra
-_CRC_GLOBAL = wire.spec(_ID_GLOBAL).crc_extra
-_CRC_ATTITUDE = wire.spec(_ID_ATTITUDE).crc_extra
+_CRC_LOCAL = codec.spec(_ID_LOCAL).crc_extra
+_CRC_GLOBAL = codec.spec(_ID_GLOBAL).crc_extra
+_CRC_ATTITUDE = codec.spec(_ID_ATTITUDE).crc_extra
 for _mid, _st in ((_ID_LOCAL, _LOCAL), (_ID_GLOBAL, _GLOBAL), (_ID_ATTITUDE, _ATTITUDE)):
-    if wire.spec(_mid).struct.format.lstrip("<") != _st.format.lstrip("<"):
+    if codec.spec(_mid).struct.format.lstrip("<") != _st.format.lstrip("<"):
         raise VehicleError(f"pymavlink's layout of message {_mid} changed: update sitl_plant.plant")
 
-_SPEC_SETPOINT = wire.spec("SET_POSITION_TARGET_LOCAL_NED")
-_SPEC_COMMAND_LONG = wire.spec("COMMAND_LONG")
-_SPEC_COMMAND_INT = wire.spec("COMMAND_INT")
-_SPEC_PARAM_READ = wire.spec("PARAM_REQUEST_READ")
-_SPEC_PARAM_LIST = wire.spec("PARAM_REQUEST_LIST")
-_SPEC_PARAM_SET = wire.spec("PARAM_SET")
-_SPEC_SET_MODE = wire.spec("SET_MODE")
+_SPEC_SETPOINT = codec.spec("SET_POSITION_TARGET_LOCAL_NED")
+_SPEC_COMMAND_LONG = codec.spec("COMMAND_LONG")
+_SPEC_COMMAND_INT = codec.spec("COMMAND_INT")
+_SPEC_PARAM_READ = codec.spec("PARAM_REQUEST_READ")
+_SPEC_PARAM_LIST = codec.spec("PARAM_REQUEST_LIST")
+_SPEC_PARAM_SET = codec.spec("PARAM_SET")
+_SPEC_SET_MODE = codec.spec("SET_MODE")
 # Kernel receive timestamps (Linux SO_TIMESTAMPNS; Python 3.11 does not name the constant).
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 _ANC_SIZE = socket.CMSG_SPACE(16)
@@ -182,9 +182,9 @@ def _scenario_agent_count(path: str) -> int:
 
 def _scenario_initial(path: str, vehicles: int | None) -> tuple[np.ndarray, np.ndarray]:
     try:
-        from swarm import scenario as scenario_mod
+        from swarm.formation import scenario as scenario_mod
     except ImportError as exc:
-        raise ScenarioError(f"--scenario {path}: swarm.scenario is not available ({exc})") from None
+        raise ScenarioError(f"--scenario {path}: swarm.formation.scenario is not available ({exc})") from None
     scn = scenario_mod.load_scenario(path)
     ic = scenario_mod.initial_conditions(scn)
     if isinstance(ic, tuple):
@@ -257,9 +257,9 @@ class Plant:
         self.boot_ns = self.clock.now_ns()
         self.fleet = Fleet(ground, headings, params, self.boot_ns)
         ids = range(1, self.n + 1)
-        key_of = wire.load_keys(cfg.mavlink_key, ids) if cfg.mavlink_key else {}
-        self._signing = [wire.Signing(key_of[i]) if i in key_of else None for i in ids]
-        self._packers = [wire.Packer(i, 1, self._signing[i - 1]) for i in ids]
+        key_of = codec.load_keys(cfg.mavlink_key, ids) if cfg.mavlink_key else {}
+        self._signing = [codec.Signing(key_of[i]) if i in key_of else None for i in ids]
+        self._packers = [codec.Packer(i, 1, self._signing[i - 1]) for i in ids]
         self._agent_addr = [(self._resolve(i), cfg.agent_port_base + i - 1) for i in ids]
         self._gcs_addr = (self._resolve(0), cfg.gcs_port) if cfg.gcs_port else None
 
@@ -294,7 +294,7 @@ class Plant:
         return self
 
     def _open_zenoh(self) -> None:
-        from swarm import transport
+        from swarm.net import transport
 
         self._session = transport.open_session(self.cfg.zenoh)
         self._drops = transport.DropCounter()
@@ -306,7 +306,7 @@ class Plant:
     def declare_alive(self) -> None:
         """The liveliness token (after open: the launcher starts agents once it appears)."""
         if self._session is not None:
-            from swarm import transport
+            from swarm.net import transport
 
             self._token = transport.declare_alive(self._session, self.cfg.fleet, "plant", "0")
 
@@ -484,7 +484,7 @@ class Plant:
         bump = self.counters.bump
         bump("datagrams_rx")
         before = sum(errors.values())
-        frames = wire.parse_datagram(data, self._signing[i], now, errors)
+        frames = codec.parse_datagram(data, self._signing[i], now, errors)
         if sum(errors.values()) != before:
             bump("bad_datagrams")
         for fr in frames:
@@ -495,7 +495,7 @@ class Plant:
                 _log.warning("vehicle %d: message %d from %s: %r", i + 1, fr.msgid, addr, exc)
 
     # --- receiving -----------------------------------------------------------------------
-    def _dispatch(self, i: int, fr: wire.Frame, addr: tuple[str, int], now: int) -> None:
+    def _dispatch(self, i: int, fr: codec.Frame, addr: tuple[str, int], now: int) -> None:
         msgid = fr.msgid
         fleet = self.fleet
         sysid = i + 1

@@ -157,7 +157,7 @@ def paper_run(tmp_path_factory) -> RunResult:
         agent_base = free_port_base(8)
         plant_base = free_port_base(8)
         argv = [
-            PY, "-m", "swarm.cli", "run", str(REPO / "scenarios" / "paper_square.toml"),
+            PY, "-m", "swarm", "run", str(REPO / "scenarios" / "paper_square.toml"),
             "--out", str(out), "--duration", "14", "--fleet", fleet,
             "--agent-port-base", str(agent_base), "--plant-port-base", str(plant_base),
         ]

@@ -25,7 +25,6 @@ from typing import Any
 
 import zenoh
 
-from swarm import keys
 from swarm.errors import WireError
 from swarm.messages import (
     AgentConfig,
@@ -48,6 +47,7 @@ from swarm.messages import (
     decode,
     encode,
 )
+from swarm.net import keys
 
 __all__ = ["MUTATIONS", "mutate", "random_payload", "example_messages", "fleet_layout", "spray_garbage"]
 

@@ -3,7 +3,7 @@
     with FleetHarness(procs, scenario=path) as run:       # procs: conftest's Procs fixture
         run.start_plant(); run.start_agents()
         run.wait_state("waiting_config")
-        run.upload()                                      # configurations from swarm.plan
+        run.upload()                                      # configurations from swarm.formation.plan
         run.takeoff()                                     # arm, OFFBOARD, climb: "ready"
         t0 = run.start()                                  # start(t0) for every agent
         run.wait_mission_time(20.0)
@@ -31,9 +31,9 @@ from typing import Any
 import numpy as np
 from conftest import PY, free_port_base, new_fleet, wait_for
 
-from swarm import keys, report, scaling, transport
+from swarm.commands.run import convergence_failure
 from swarm.errors import WireError
-from swarm.launcher import convergence_failure
+from swarm.formation import scaling
 from swarm.messages import (
     AgentConfig,
     AgentState,
@@ -46,6 +46,8 @@ from swarm.messages import (
     TruthFrame,
     decode,
 )
+from swarm.net import keys, transport
+from swarm.recording import report
 
 __all__ = [
     "FleetHarness",
@@ -62,17 +64,17 @@ __all__ = [
 
 def design_angular_velocity(scenario: Path) -> float:
     """The 2D angular velocity the scenario's parameters produce at scale 1 (rad/s)."""
-    from swarm.design import design_formation
-    from swarm.scenario import load_scenario
+    from swarm.formation.design import design_formation
+    from swarm.formation.scenario import load_scenario
 
     return float(design_formation(load_scenario(scenario)).angular_velocity_rad_s)
 
 
 def plan_configs(scenario: Path, fleet: str, config_id: int = 1) -> dict[int, AgentConfig]:
     """The per-agent configurations the ground station would upload (formation core)."""
-    from swarm.design import design_formation
-    from swarm.plan import make_agent_configs
-    from swarm.scenario import load_scenario
+    from swarm.formation.design import design_formation
+    from swarm.formation.plan import make_agent_configs
+    from swarm.formation.scenario import load_scenario
 
     scn = load_scenario(scenario)
     return dict(make_agent_configs(scn, design_formation(scn), fleet, config_id))
@@ -346,7 +348,7 @@ def stall_intervals(
 ) -> list[tuple[float, float, float]]:
     """(start, end, gap) in mission seconds after each stall of the machine.
 
-    swarm.report.stall_intervals over the truth stamps (the plant did not run) and each
+    swarm.recording.report.stall_intervals over the truth stamps (the plant did not run) and each
     agent's tick stamps (its vehicle flew its last command meanwhile): a gap of more than
     gap_s (three 50 Hz periods) starts an interval that lasts until settle_s after it.
     """
@@ -371,7 +373,7 @@ class FormationMetrics:
     heading_rad: np.ndarray  # unwrapped heading of the formation (from edge 1)
     longest_stall_s: float = 0.0  # of the `reports` stalls overlapping the window
     machine_stalls: int = 0  # how many of those there are
-    freeze_allowance_m: float = 0.0  # the error a freeze that long explains (swarm.report)
+    freeze_allowance_m: float = 0.0  # the error a freeze that long explains (swarm.recording.report)
     kept: np.ndarray | None = None  # per frame: outside `exclude` and the machine's stalls
 
     @property
@@ -493,7 +495,7 @@ def check_steady_state(m: FormationMetrics, label: str, tol_m: float = 0.05) -> 
         f" rad/s, side {m.side_kept_m.min():.2f}..{m.side_kept_m.max():.2f} m outside stalls"
     )
     print(text)
-    # The judgement of `swarm run` (swarm.launcher.convergence_failure), on the truth seen here.
+    # The judgement of `swarm run` (swarm.commands.run.convergence_failure), on the truth seen here.
     why = convergence_failure(
         {
             "steady_state_max_abs_error_m": m.raw_steady_state_max_abs_error_m,

@@ -285,9 +285,9 @@ def observe_main(argv: list[str]) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     import zenoh
 
-    from swarm import keys, transport
     from swarm.errors import WireError
     from swarm.messages import AgentStatus, ControlReport, decode
+    from swarm.net import keys, transport
 
     parser = argparse.ArgumentParser(prog="netns.py observe")
     parser.add_argument("fleet")

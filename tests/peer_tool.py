@@ -15,8 +15,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from swarm import keys, transport  # noqa: E402
 from swarm.messages import AgentState  # noqa: E402
+from swarm.net import keys, transport  # noqa: E402
 
 
 def main(argv: list[str]) -> int:

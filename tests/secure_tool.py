@@ -25,7 +25,6 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from swarm import keys, transport  # noqa: E402
 from swarm.errors import TransportError, WireError  # noqa: E402
 from swarm.messages import (  # noqa: E402
     AgentConfig,
@@ -37,6 +36,7 @@ from swarm.messages import (  # noqa: E402
     decode,
     encode,
 )
+from swarm.net import keys, transport  # noqa: E402
 
 MARKER = "FORGED"
 FORGED_LAT_DEG = -33.0  # forged states are valid AgentStates: only this tells them apart

@@ -32,7 +32,7 @@ from harness import (
     max_edge_errors,
 )
 
-from swarm import control, keys, scaling, transport
+from swarm.formation import control, scaling
 from swarm.messages import (
     AgentConfig,
     AgentState,
@@ -42,6 +42,7 @@ from swarm.messages import (
     MuComponents,
     encode,
 )
+from swarm.net import keys, transport
 
 SCENARIO = REPO / "scenarios" / "paper_square.toml"
 RUN_S = 20.0

@@ -10,8 +10,8 @@ import pytest
 from conftest import REPO, wait_for
 from harness import FleetHarness
 
-from swarm import keys, transport
 from swarm.messages import AgentConfig, decode, encode
+from swarm.net import keys, transport
 
 pytestmark = pytest.mark.slow
 

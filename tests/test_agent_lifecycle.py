@@ -90,7 +90,7 @@ class FakeLink:
     heartbeat the test sets (the real failsafe is in test_faults.py)."""
 
     def __init__(self, clock) -> None:
-        from swarm.mavlink_bridge import LinkStats
+        from swarm.mavlink.link import LinkStats
 
         self.clock = clock
         self.on_state = None
@@ -113,7 +113,7 @@ class FakeLink:
         self.beat_ns = self.clock.now_ns()
 
     def state(self):
-        from swarm.mavlink_bridge import VehicleState
+        from swarm.mavlink.link import VehicleState
 
         now = self.clock.now_ns()
         return VehicleState(
@@ -154,9 +154,9 @@ def test_agent_back_into_the_mission_after_a_vehicle_failure(fleet: str) -> None
     from harness import plan_configs
 
     from agent_proc.agent import RECOVER_PERIOD_S, Agent, AgentOptions
-    from swarm import transport
     from swarm.clock import ManualClock
     from swarm.messages import FleetCommand, encode
+    from swarm.net import transport
 
     square = Path(__file__).resolve().parents[1] / "scenarios" / "paper_square.toml"
     cfg = plan_configs(square, fleet)[1]

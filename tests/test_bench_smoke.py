@@ -26,7 +26,7 @@ REQUIRED_KEYS = (
 @pytest.mark.parametrize("name", ["machine", "scale", "fidelity", "faults", "quick"])
 def test_help(name: str) -> None:
     done = subprocess.run(
-        [PY, "-m", "swarm.cli", "bench", name, "--help"],
+        [PY, "-m", "swarm", "bench", name, "--help"],
         cwd=REPO, capture_output=True, text=True, timeout=60,
     )
     assert done.returncode == 0, done.stderr
@@ -49,7 +49,7 @@ def test_tiny_scale_run_prints_required_keys(tmp_path: Path) -> None:
     scenario.write_text(text.replace("altitude_m = 10.0", "altitude_m = 2.0"))
     prefix = new_fleet("smk")
     results = tmp_path / "scale.json"
-    argv = [PY, "-m", "swarm.cli", "bench", "scale", "--agents", "4", "--rate", "50"]
+    argv = [PY, "-m", "swarm", "bench", "scale", "--agents", "4", "--rate", "50"]
     argv += ["--duration", "2", "--warmup", "0.5", "--formation", str(scenario)]
     argv += ["--fleet-prefix", prefix, "--results", str(results), "--json"]
     proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

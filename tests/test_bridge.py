@@ -13,7 +13,7 @@ from conftest import PY, free_port_base, wait_for
 
 from swarm import geo
 from swarm.errors import VehicleError
-from swarm.mavlink_bridge import (
+from swarm.mavlink.link import (
     PX4_HOLD,
     PX4_OFFBOARD,
     BootClockMap,

@@ -14,9 +14,9 @@ from conftest import REPO
 from agent_proc.__main__ import build_parser as agent_parser
 from ground_station.__main__ import build_parser as ground_parser
 from sitl_plant.__main__ import build_parser as plant_parser
-from swarm.recorder import build_parser as recorder_parser
-from swarm.scenario import load_scenario
-from swarm.transport import router_parser
+from swarm.formation.scenario import load_scenario
+from swarm.net.transport import router_parser
+from swarm.recording.recorder import build_parser as recorder_parser
 
 COMPOSE = yaml.safe_load((REPO / "docker-compose.yml").read_text())
 SERVICES = COMPOSE["services"]
@@ -25,7 +25,7 @@ SERVICES = COMPOSE["services"]
 def _parser_for(command: list[str]) -> tuple[argparse.ArgumentParser, list[str]]:
     assert command[:2] == ["python", "-m"], command
     module, rest = command[2], command[3:]
-    if module == "swarm.cli":
+    if module == "swarm":
         sub, rest = rest[0], rest[1:]
         return {"record": recorder_parser, "router": router_parser}[sub](), rest
     return {

@@ -8,7 +8,8 @@ import msgspec
 import numpy as np
 import pytest
 
-from swarm import control, geo, law, scaling
+from swarm import geo
+from swarm.formation import control, law, scaling
 from swarm.messages import (
     AgentConfig,
     AgentState,

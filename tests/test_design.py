@@ -12,7 +12,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from swarm.design import (
+from swarm.commands.design import main as design_main
+from swarm.errors import DesignError
+from swarm.formation.design import (
     EdgeParameters,
     design_formation,
     design_parameters,
@@ -24,12 +26,10 @@ from swarm.design import (
     solve_per_agent,
     transfer_matrix,
 )
-from swarm.design_cli import main as design_main
-from swarm.errors import DesignError
-from swarm.graph import edges_from_ids, henneberg_framework
+from swarm.formation.graph import edges_from_ids, henneberg_framework
+from swarm.formation.plan import make_agent_configs, make_design_record
+from swarm.formation.scenario import bundled, load_scenario, parse_scenario
 from swarm.messages import AgentConfig, DesignRecord, decode, encode
-from swarm.plan import make_agent_configs, make_design_record
-from swarm.scenario import bundled, load_scenario, parse_scenario
 
 SQUARE_M = np.array([[0.0, 0.0], [15.0, 0.0], [15.0, 15.0], [0.0, 15.0]])
 PAPER_EDGES = edges_from_ids([[1, 2], [2, 3], [3, 1], [4, 3], [4, 1]])
@@ -281,7 +281,7 @@ def test_design_cli_refuses_with_a_reason(tmp_path, capsys):
 
 def test_design_cli_as_a_module():
     out = subprocess.run(
-        [sys.executable, "-m", "swarm.design_cli", str(bundled("henneberg_20.toml")), "--json"],
+        [sys.executable, "-m", "swarm.commands.design", str(bundled("henneberg_20.toml")), "--json"],
         capture_output=True,
         text=True,
         timeout=120,

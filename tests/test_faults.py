@@ -52,9 +52,10 @@ from harness import (
     max_edge_errors,
 )
 
-from swarm import keys, scaling, transport
 from swarm.errors import WireError
+from swarm.formation import scaling
 from swarm.messages import AgentConfig, AgentStatus, ControlReport, TruthFrame, decode
+from swarm.net import keys, transport
 
 __all__ = [
     "NS",
@@ -416,7 +417,7 @@ def ff(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FaultFleet]:
 
 
 def _recorder_argv(fleet: str, root: Path) -> list[str]:
-    return [PY, "-m", "swarm.cli", "record", "--fleet", fleet, "--out", str(root / "run.mcap"),
+    return [PY, "-m", "swarm", "record", "--fleet", fleet, "--out", str(root / "run.mcap"),
             "--scenario", str(SCENARIO)]
 
 
@@ -498,7 +499,7 @@ def test_agent_sigkill_holds_then_rejoins_the_mission(ff: FaultFleet) -> None:
 
 def _wait_hold_heartbeat(port: int, vehicle: int, timeout_s: float) -> tuple[int, str]:
     """Listen on a dead agent's MAVLink port until the vehicle's HEARTBEAT says HOLD."""
-    from swarm.mavlink_bridge import PX4_HOLD, px4_mode_name  # noqa: I001  (sets MAVLINK20 first)
+    from swarm.mavlink.link import PX4_HOLD, px4_mode_name  # noqa: I001  (sets MAVLINK20 first)
     from pymavlink import mavutil
 
     conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250)
@@ -631,7 +632,7 @@ def _runs(items: list[str]) -> list[tuple[str, int]]:
 def test_recorder_sigkill_recovered_and_restarted(ff: FaultFleet) -> None:
     from mcap.reader import make_reader
 
-    from swarm.mcap_io import iter_records
+    from swarm.recording.mcap_io import iter_records
 
     ff.require_converged()
     h = ff.h
@@ -648,7 +649,7 @@ def test_recorder_sigkill_recovered_and_restarted(ff: FaultFleet) -> None:
     # `swarm recover` salvages what was written; at most about a chunk (1 s) is lost.
     size_killed = mcap.stat().st_size
     # niced: a CPU burst of this test's own making must not starve the fleet
-    done = subprocess.run(["nice", "-n", "10", PY, "-m", "swarm.cli", "recover", str(mcap)], cwd=REPO,
+    done = subprocess.run(["nice", "-n", "10", PY, "-m", "swarm", "recover", str(mcap)], cwd=REPO,
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stdout + done.stderr
     assert "input truncated" in done.stdout, done.stdout
@@ -792,7 +793,7 @@ def plant_status(procs: Procs, plant: subprocess.Popen, log_name: str = "plant")
 
 
 def test_every_survivor_exits_0_on_sigterm(ff: FaultFleet) -> None:
-    from swarm.mcap_io import summarize
+    from swarm.recording.mcap_io import summarize
 
     h = ff.h
     codes = {f"agent{i}": ff.procs.stop(p, timeout_s=15) for i, p in h.agents.items()}

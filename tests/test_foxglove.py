@@ -11,7 +11,6 @@ from pathlib import Path
 import jsonschema
 import pytest
 
-from swarm import foxglove, keys
 from swarm.messages import (
     DesignEdge,
     DesignRecord,
@@ -20,6 +19,8 @@ from swarm.messages import (
     TruthFrame,
     TruthVehicle,
 )
+from swarm.net import keys
+from swarm.recording import foxglove
 
 SHARED = Path("/work/shared/foxglove-schemas")
 

@@ -23,8 +23,9 @@ from garbage import MUTATIONS, example_messages, fleet_layout, mutate, random_pa
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from swarm import keys, messages, transport
+from swarm import messages
 from swarm.errors import WireError
+from swarm.net import keys, transport
 
 TYPES = sorted(messages.MESSAGE_TYPES.items())
 INT64 = (-(2**63), 2**63 - 1)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from swarm.graph import (
+from swarm.formation.graph import (
     centroid_offsets,
     degrees,
     distances,
@@ -17,7 +17,7 @@ from swarm.graph import (
     relative_vectors,
     unit_vectors,
 )
-from swarm.rigidity import check_rigidity, minimal_edge_count
+from swarm.formation.rigidity import check_rigidity, minimal_edge_count
 
 SQUARE_M = np.array([[0.0, 0.0], [15.0, 0.0], [15.0, 15.0], [0.0, 15.0]])
 PAPER_EDGES = edges_from_ids([[1, 2], [2, 3], [3, 1], [4, 3], [4, 1]])

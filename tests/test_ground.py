@@ -708,7 +708,7 @@ def test_rejoiner_comeback_waits_for_a_fresh_status() -> None:
 
 _SERVE_ONE = """
 import sys, time
-from swarm import transport
+from swarm.net import transport
 from swarm.messages import AgentConfig, ConfigAck, decode
 fleet, aid = sys.argv[1], int(sys.argv[2])
 with transport.open_session() as s:

@@ -28,8 +28,8 @@ from ground_station import GroundStation, UploadFailed, prepare_mission, upload_
 from ground_station.app import NotConfigured, start_mission
 from ground_station.monitor import CLEAR_SCREEN
 from ground_station.results import EXIT_AGENTS, EXIT_NOT_ACKED
-from swarm import keys, transport
 from swarm.messages import ConfigEdge, DesignRecord, MuComponents, decode
+from swarm.net import keys, transport
 
 pytestmark = pytest.mark.slow
 

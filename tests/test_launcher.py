@@ -12,7 +12,7 @@ import pytest
 from conftest import PY, REPO, free_port_base, new_fleet, wait_for
 from harness import STRICT
 
-from swarm.launcher import convergence_failure
+from swarm.commands.run import convergence_failure
 
 pytestmark = pytest.mark.slow
 
@@ -56,7 +56,7 @@ def _fleet_processes(fleet: str) -> list[psutil.Process]:
 def test_sigint_leaves_no_process_behind(tmp_path):
     fleet = new_fleet("int")
     argv = [
-        PY, "-m", "swarm.cli", "run", str(REPO / "scenarios" / "paper_square.toml"),
+        PY, "-m", "swarm", "run", str(REPO / "scenarios" / "paper_square.toml"),
         "--out", str(tmp_path / "run"), "--duration", "60", "--fleet", fleet,
         "--agent-port-base", str(free_port_base(8)), "--plant-port-base", str(free_port_base(8)),
     ]
@@ -88,7 +88,7 @@ def test_an_earlier_run_in_out_is_refused_before_anything_starts(tmp_path):
     (out / "run.mcap").write_bytes(b"an earlier run")
     (out / "logs" / "agent1.log").write_text("old\n")
     fleet = new_fleet("ow")
-    argv = [PY, "-m", "swarm.cli", "run", str(REPO / "scenarios" / "paper_square.toml"), "--out", str(out), "--fleet", fleet]
+    argv = [PY, "-m", "swarm", "run", str(REPO / "scenarios" / "paper_square.toml"), "--out", str(out), "--fleet", fleet]
     done = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=60)
     assert done.returncode != 0
     assert f"--out {out} holds an earlier run (" in done.stderr and "run.mcap" in done.stderr
@@ -97,7 +97,7 @@ def test_an_earlier_run_in_out_is_refused_before_anything_starts(tmp_path):
     assert not _fleet_processes(fleet)
     # --overwrite clears exactly the earlier run's files before starting (checked here without
     # starting a fleet: the helper the launcher uses).
-    from swarm.launcher import _prepare_out
+    from swarm.commands.run import _prepare_out
 
     (out / "notes.txt").write_text("mine\n")
     _prepare_out(out, overwrite=True)
@@ -110,7 +110,7 @@ def test_secure_tls_run_flies_through_the_acl_router_with_signed_mavlink(tmp_pat
     out = tmp_path / "run"
     fleet = new_fleet("sec")
     argv = [
-        PY, "-m", "swarm.cli", "run", str(REPO / "scenarios" / "paper_square.toml"),
+        PY, "-m", "swarm", "run", str(REPO / "scenarios" / "paper_square.toml"),
         "--secure", "--tls", "--router-port", str(free_port_base(1)),
         "--out", str(out), "--duration", "10", "--fleet", fleet,
         "--agent-port-base", str(free_port_base(8)), "--plant-port-base", str(free_port_base(8)),

@@ -8,8 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from swarm.errors import DesignError
-from swarm.graph import distances, henneberg_framework
-from swarm.law import HEAD, TAIL, agent_velocity, formation_velocities, mu_at
+from swarm.formation.graph import distances, henneberg_framework
+from swarm.formation.law import HEAD, TAIL, agent_velocity, formation_velocities, mu_at
 
 
 def per_agent(p, edges, d, mu, mu_tilde, gain):

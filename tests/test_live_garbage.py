@@ -48,8 +48,8 @@ from test_faults import (
     window_quantile_m,
 )
 
-from swarm import keys
 from swarm.messages import AgentStatus
+from swarm.net import keys
 
 pytestmark = pytest.mark.slow
 
@@ -118,7 +118,7 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveFleet]:
             try:
                 recorder = procs.start(
                     "recorder",
-                    [PY, "-m", "swarm.cli", "record", "--fleet", h.fleet,
+                    [PY, "-m", "swarm", "record", "--fleet", h.fleet,
                      "--out", str(root / "run.mcap"), "--scenario", str(SCENARIO)],
                 )
                 h.start_plant()
@@ -191,7 +191,7 @@ def _neighbours(h: FleetHarness, agent: int) -> set[int]:
 
 def mavlink_garbage(rng: random.Random) -> dict[str, Callable[[], bytes]]:
     """Makers of bad datagrams for vehicle 1's telemetry port, by kind."""
-    from swarm.mavlink_bridge import PX4_OFFBOARD  # noqa: I001  (sets MAVLINK20 first)
+    from swarm.mavlink.link import PX4_OFFBOARD  # noqa: I001  (sets MAVLINK20 first)
     from pymavlink import mavutil
 
     vehicle = mavutil.mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
@@ -365,9 +365,9 @@ def test_every_process_exits_0_on_sigterm(live: LiveFleet) -> None:
 
 
 def test_the_recorder_survived_and_recorded_every_garbage_payload(live: LiveFleet) -> None:
-    from swarm.mcap_io import summarize
-    from swarm.report import build_report
-    from swarm.scenario import load_scenario
+    from swarm.formation.scenario import load_scenario
+    from swarm.recording.mcap_io import summarize
+    from swarm.recording.report import build_report
 
     h = live.h
     code = live.procs.stop(live.recorder, timeout_s=20)

@@ -1,5 +1,5 @@
 """MAVLink 2 signing between each agent and its own vehicle, against the real plant process
-over UDP: per-vehicle keys from swarm.security.make_mavlink_keys; setpoints signed with the
+over UDP: per-vehicle keys from swarm.net.security.make_mavlink_keys; setpoints signed with the
 wrong key (or another vehicle's key), unsigned, replayed, or with an old timestamp are refused
 and counted by reason; telemetry is signed with the vehicle's own key."""
 
@@ -17,8 +17,8 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink: signing needs MAVLi
 
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
-from swarm import security  # noqa: E402
 from swarm.errors import VehicleError  # noqa: E402
+from swarm.net import security  # noqa: E402
 
 _EPOCH_2015_S = 1_420_070_400
 _ONE_MINUTE = 60 * 100_000  # signing time is in 10 us units
@@ -74,7 +74,7 @@ def test_make_mavlink_keys_writes_private_distinct_32_byte_keys(tmp_path):
     again = security.make_mavlink_keys(tmp_path / "keys", 4)  # a new call: new keys
     assert [security.load_mavlink_key(p) for p in again] != keys
     # The plant reads the same files through its own loader (the shared convention).
-    from sitl_plant.wire import load_keys
+    from swarm.mavlink.codec import load_keys
 
     by_vehicle = load_keys(str(tmp_path / "keys"), [1, 2, 3, 4])
     assert [by_vehicle[i] for i in range(1, 5)] == [security.load_mavlink_key(p) for p in again]

@@ -9,21 +9,7 @@ import pytest
 from conftest import wait_for
 from mcap.reader import make_reader
 
-from swarm import keys
 from swarm.errors import RecordingError
-from swarm.mcap_io import (
-    ReadState,
-    RunWriter,
-    SeqGaps,
-    iter_messages,
-    iter_records,
-    message_type_for_key,
-    read_metadata,
-    rewrite_fleet,
-    schema_for_key,
-    summarize,
-    topic_matches,
-)
 from swarm.messages import (
     AgentConfig,
     AgentState,
@@ -36,8 +22,22 @@ from swarm.messages import (
     TruthFrame,
     encode,
 )
-from swarm.recover import main as recover_main
-from swarm.recover import recover
+from swarm.net import keys
+from swarm.recording.mcap_io import (
+    ReadState,
+    RunWriter,
+    SeqGaps,
+    iter_messages,
+    iter_records,
+    message_type_for_key,
+    read_metadata,
+    rewrite_fleet,
+    schema_for_key,
+    summarize,
+    topic_matches,
+)
+from swarm.recording.recover import main as recover_main
+from swarm.recording.recover import recover
 
 
 def _state(seq: int, agent: int = 1) -> AgentState:
@@ -186,7 +186,7 @@ def _data_section_end(path) -> int:
     """Where the summary starts: cutting before it is what a killed writer leaves."""
     from mcap.records import Footer
 
-    from swarm.mcap_io import raw_records
+    from swarm.recording.mcap_io import raw_records
 
     footer = [r for r in raw_records(path, ReadState()) if isinstance(r, Footer)][0]
     return footer.summary_start

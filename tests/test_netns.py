@@ -35,9 +35,9 @@ import yaml
 from conftest import PY, REPO, Procs, wait_for
 from netns import NET, Topology, process_netns_inode, unavailable_reason
 
-from swarm import keys
-from swarm.mcap_io import iter_messages
 from swarm.messages import ControlReport, TruthFrame
+from swarm.net import keys
+from swarm.recording.mcap_io import iter_messages
 
 pytestmark = [pytest.mark.slow, pytest.mark.netns]
 
@@ -83,7 +83,7 @@ def compose_commands(fleet: str, mcap: Path, duration_s: float) -> dict[str, lis
     The compose router is zenohd; here it is `swarm router` (same port, no scouting)."""
     services = yaml.safe_load((REPO / "docker-compose.yml").read_text())["services"]
     out: dict[str, list[str]] = {
-        "router": [PY, "-m", "swarm.cli", "router", "--listen", f"tcp/0.0.0.0:{ROUTER_PORT}", "--no-scouting"]
+        "router": [PY, "-m", "swarm", "router", "--listen", f"tcp/0.0.0.0:{ROUTER_PORT}", "--no-scouting"]
     }
     for name in SERVICES[1:]:
         argv = list(services[name]["command"])
@@ -221,7 +221,7 @@ def test_compose_topology_in_namespaces(netns_ok, procs: Procs, fleet: str, tmp_
         running_reports = [c for c in controls[i] if c.t_s is not None and c.t_s > 6.0]
         assert len(running_reports) > 100, f"agent {i}: {len(controls[i])} control reports"
     report_proc = subprocess.run(
-        [PY, "-m", "swarm.cli", "report", str(mcap), "--json"], capture_output=True, text=True, timeout=120, cwd=REPO
+        [PY, "-m", "swarm", "report", str(mcap), "--json"], capture_output=True, text=True, timeout=120, cwd=REPO
     )
     assert report_proc.returncode == 0, report_proc.stderr
     report = json.loads(report_proc.stdout)
@@ -231,7 +231,7 @@ def test_compose_topology_in_namespaces(netns_ok, procs: Procs, fleet: str, tmp_
     print(f"\nnetns run: steady-state max |e| {error_m} m, machine stalls {form.get('machine_stalls')},"
           f" wall {wall_s:.1f} s")
     # Converged as `swarm run` judges it (outside the machine's stalls when one took it over).
-    from swarm.launcher import convergence_failure
+    from swarm.commands.run import convergence_failure
 
     assert not convergence_failure(form, CONVERGED_M), (convergence_failure(form, CONVERGED_M), form)
 

@@ -19,11 +19,11 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
-from sitl_plant import wire  # noqa: E402
 from sitl_plant.fleet import Mode, custom_mode_of  # noqa: E402
 from sitl_plant.testing import MavClient, PlantProcess, free_udp_base  # noqa: E402
-from swarm import keys  # noqa: E402
 from swarm.geo import Geodetic, geodetic_to_ned  # noqa: E402
+from swarm.mavlink import codec  # noqa: E402
+from swarm.net import keys  # noqa: E402
 
 pytestmark = pytest.mark.slow
 mavlink = mavutil.mavlink
@@ -161,12 +161,12 @@ def test_signing_rejects_unsigned_bad_and_replayed_packets(stack, tmp_path, flee
     wrong = mavlink.MAVLink(None, srcSystem=254, srcComponent=190)
     wrong.signing.secret_key = bytes(32)
     wrong.signing.sign_outgoing = True
-    wrong.signing.timestamp = wire.signing_timestamp(time.time_ns())
+    wrong.signing.timestamp = codec.signing_timestamp(time.time_ns())
     raw.sendto(wrong.command_long_encode(1, 1, 400, 0, 0, 0, 0, 0, 0, 0, 0).pack(wrong), dest)
     replayer = mavlink.MAVLink(None, srcSystem=253, srcComponent=190)
     replayer.signing.secret_key = key
     replayer.signing.sign_outgoing = True
-    replayer.signing.timestamp = wire.signing_timestamp(time.time_ns())
+    replayer.signing.timestamp = codec.signing_timestamp(time.time_ns())
     packet = replayer.param_request_read_encode(1, 1, b"MIS_TAKEOFF_ALT", -1).pack(replayer)
     raw.sendto(packet, dest)
     raw.sendto(packet, dest)
@@ -264,8 +264,8 @@ def test_takeoff_land_parameters_and_requests(stack, tmp_path, fleet):
 
 
 def test_truth_on_zenoh_start_command_gcs_port_and_clean_exit(stack, tmp_path, fleet):
-    from swarm import transport
     from swarm.messages import FleetCommand, TruthFrame, decode
+    from swarm.net import transport
 
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     stack.callback(gcs.close)
@@ -318,7 +318,7 @@ def test_truth_on_zenoh_start_command_gcs_port_and_clean_exit(stack, tmp_path, f
 
 
 def test_scenario_initial_table_sets_homes_and_headings(stack, tmp_path, fleet):
-    scenario_mod = pytest.importorskip("swarm.scenario")
+    scenario_mod = pytest.importorskip("swarm.formation.scenario")
     path = tmp_path / "square.toml"
     path.write_text(
         'name = "plant-square"\nduration_s = 5.0\n'

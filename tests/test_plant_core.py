@@ -15,7 +15,6 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from sitl_plant import wire  # noqa: E402
 from sitl_plant.fleet import (  # noqa: E402
     SETPOINT_MASKS,
     CommandIn,
@@ -28,6 +27,7 @@ from sitl_plant.plant import Plant, PlantConfig, grid_positions  # noqa: E402
 from swarm.clock import NS_PER_S, ManualClock  # noqa: E402
 from swarm.errors import VehicleError  # noqa: E402
 from swarm.geo import geodetic_to_ned  # noqa: E402
+from swarm.mavlink import codec  # noqa: E402
 from swarm.messages import TruthFrame, decode  # noqa: E402
 
 KEY = bytes(range(32))
@@ -39,7 +39,7 @@ def _pymav(key: bytes | None = None, sysid: int = 255) -> mavlink.MAVLink:
     if key is not None:
         mav.signing.secret_key = key
         mav.signing.sign_outgoing = True
-        mav.signing.timestamp = wire.signing_timestamp(time.time_ns())
+        mav.signing.timestamp = codec.signing_timestamp(time.time_ns())
     return mav
 
 
@@ -52,7 +52,7 @@ def _setpoint_bytes(mav, target=1, frame=8, mask=3527, v=(1.0, 0.0, 0.0), yaw=0.
 
 
 def test_our_frames_decode_in_pymavlink_including_signed_and_bundled():
-    p = wire.Packer(7, 1)
+    p = codec.Packer(7, 1)
     now = time.time_ns()
     data = p.message("HEARTBEAT", now, type=2, autopilot=12, base_mode=129, custom_mode=0x60000, system_status=4, mavlink_version=3)
     data += p.message("LOCAL_POSITION_NED", now, time_boot_ms=9, x=1.25, y=-2.5, z=0.0, vx=0.5, vy=0.0, vz=0.0)
@@ -63,7 +63,7 @@ def test_our_frames_decode_in_pymavlink_including_signed_and_bundled():
     assert msgs[1].x == 1.25 and msgs[1].y == -2.5 and msgs[1].vz == 0.0  # truncated payload
     assert [m.get_seq() for m in msgs] == [0, 1]
 
-    signed = wire.Packer(7, 1, wire.Signing(KEY))
+    signed = codec.Packer(7, 1, codec.Signing(KEY))
     frame = signed.message("ATTITUDE", now, time_boot_ms=1, yaw=0.3)
     rx = _pymav()
     rx.signing.secret_key = KEY
@@ -76,9 +76,9 @@ def test_pymavlink_frames_parse_and_bad_input_is_counted():
     mav = _pymav()
     good = _setpoint_bytes(mav)
     errors: dict[str, int] = {}
-    frames = wire.parse_datagram(good + good, None, 0, errors)
+    frames = codec.parse_datagram(good + good, None, 0, errors)
     assert len(frames) == 2 and not errors
-    f = wire.spec(frames[0].msgid).unpack(frames[0].payload)
+    f = codec.spec(frames[0].msgid).unpack(frames[0].payload)
     assert f["type_mask"] == 3527 and f["vx"] == 1.0 and f["coordinate_frame"] == 8
 
     corrupt = bytearray(good)
@@ -90,16 +90,16 @@ def test_pymavlink_frames_parse_and_bad_input_is_counted():
     }
     for why, data in cases.items():
         errors = {}
-        assert wire.parse_datagram(data, None, 0, errors) == []
+        assert codec.parse_datagram(data, None, 0, errors) == []
         assert errors.get(why) == 1, (why, errors)
     # Garbage before a good frame: the parser resynchronises and keeps the frame.
     errors = {}
-    assert len(wire.parse_datagram(b"\x00\x01junk" + good, None, 0, errors)) == 1
+    assert len(codec.parse_datagram(b"\x00\x01junk" + good, None, 0, errors)) == 1
     assert errors == {"garbage": 1}
     # A MAVLink 1 frame is accepted without signing.
     mav1 = mavlink.MAVLink(None, srcSystem=200, srcComponent=1)
     v1 = mav1.heartbeat_encode(6, 8, 0, 0, 0).pack(mav1, force_mavlink1=True)
-    assert wire.parse_datagram(v1, None, 0, {})[0].version == 1
+    assert codec.parse_datagram(v1, None, 0, {})[0].version == 1
 
 
 def test_signing_rejects_unsigned_wrong_key_replay_and_old_streams():
@@ -109,37 +109,37 @@ def test_signing_rejects_unsigned_wrong_key_replay_and_old_streams():
     first = _setpoint_bytes(signed_mav)
     second = _setpoint_bytes(signed_mav)
     wrong = _setpoint_bytes(_pymav(bytes(32)))
-    s = wire.Signing(KEY)
+    s = codec.Signing(KEY)
     errors: dict[str, int] = {}
-    assert wire.parse_datagram(unsigned, s, now, errors) == []
-    assert len(wire.parse_datagram(first, s, now, errors)) == 1
-    assert wire.parse_datagram(first, s, now, errors) == []  # replayed
-    assert len(wire.parse_datagram(second, s, now, errors)) == 1
-    assert wire.parse_datagram(wrong, s, now, errors) == []
+    assert codec.parse_datagram(unsigned, s, now, errors) == []
+    assert len(codec.parse_datagram(first, s, now, errors)) == 1
+    assert codec.parse_datagram(first, s, now, errors) == []  # replayed
+    assert len(codec.parse_datagram(second, s, now, errors)) == 1
+    assert codec.parse_datagram(wrong, s, now, errors) == []
     assert errors == {"unsigned": 1, "replay": 1, "bad_signature": 1}
     # A new stream more than a minute behind the local signing clock is a replay too.
     old = _pymav(KEY, sysid=42)
-    old.signing.timestamp = wire.signing_timestamp(now - 120 * NS_PER_S)
+    old.signing.timestamp = codec.signing_timestamp(now - 120 * NS_PER_S)
     errors = {}
-    assert wire.parse_datagram(_setpoint_bytes(old), s, now, errors) == []
+    assert codec.parse_datagram(_setpoint_bytes(old), s, now, errors) == []
     assert errors == {"replay": 1}
 
 
 def test_load_keys_file_hex_directory_and_template(tmp_path):
     raw = tmp_path / "all.key"
     raw.write_bytes(KEY)
-    assert wire.load_keys(str(raw), [1, 2]) == {1: KEY, 2: KEY}
+    assert codec.load_keys(str(raw), [1, 2]) == {1: KEY, 2: KEY}
     d = tmp_path / "keys"
     d.mkdir()
     for i in (1, 2):
         (d / f"vehicle_{i}.key").write_text(bytes([i] * 32).hex() + "\n")
-    assert wire.load_keys(str(d), [1, 2]) == {1: bytes([1] * 32), 2: bytes([2] * 32)}
-    assert wire.load_keys(str(d / "vehicle_{id}.key"), [2]) == {2: bytes([2] * 32)}
+    assert codec.load_keys(str(d), [1, 2]) == {1: bytes([1] * 32), 2: bytes([2] * 32)}
+    assert codec.load_keys(str(d / "vehicle_{id}.key"), [2]) == {2: bytes([2] * 32)}
     (tmp_path / "short.key").write_bytes(b"123")
     with pytest.raises(VehicleError, match="short.key"):
-        wire.load_keys(str(tmp_path / "short.key"), [1])
+        codec.load_keys(str(tmp_path / "short.key"), [1])
     with pytest.raises(VehicleError, match="vehicle_3.key"):
-        wire.load_keys(str(d), [3])
+        codec.load_keys(str(d), [3])
 
 
 # --- the vehicle model -------------------------------------------------------------------------

@@ -2,7 +2,7 @@
 
 The publisher is this file run as a script (`python tests/test_recorder.py fleet ...`): a small
 4-agent fleet in one process that publishes what the real one does (design, active configs,
-start command, statuses, stamped states, control reports computed with swarm.control's pure
+start command, statuses, stamped states, control reports computed with swarm.formation.control's pure
 step, truth), so the recording can be checked end to end, re-simulated (--verify) and replayed.
 """
 
@@ -30,12 +30,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from conftest import PY, REPO, Procs, new_fleet, wait_for  # noqa: E402
 
-from swarm import keys  # noqa: E402
-from swarm.mcap_io import iter_records, message_type_for_key, read_metadata, summarize  # noqa: E402
 from swarm.messages import AgentConfig, ControlReport, DesignRecord, NeighbourInput, decode  # noqa: E402
+from swarm.net import keys  # noqa: E402
+from swarm.recording.mcap_io import iter_records, message_type_for_key, read_metadata, summarize  # noqa: E402
 
 THIS = str(Path(__file__).resolve())
-SWARM = [PY, "-m", "swarm.cli"]
+SWARM = [PY, "-m", "swarm"]
 SQUARE = [[0.0, 0.0], [15.0, 0.0], [15.0, 15.0], [0.0, 15.0]]
 EDGES = [(1, 2), (2, 3), (3, 1), (4, 3), (4, 1)]
 SCENARIO_TOML = 'name = "recorder-test"\nduration_s = 3.0\n'
@@ -48,7 +48,8 @@ def fleet_main(argv: list[str]) -> int:
     """A 4-agent fleet in one process: publishes until --duration, then prints its counts."""
     import numpy as np
 
-    from swarm import control, geo, transport
+    from swarm import geo
+    from swarm.formation import control
     from swarm.messages import (
         AgentState,
         AgentStatus,
@@ -61,6 +62,7 @@ def fleet_main(argv: list[str]) -> int:
         TruthFrame,
         TruthVehicle,
     )
+    from swarm.net import transport
 
     parser = argparse.ArgumentParser()
     parser.add_argument("fleet")
@@ -410,7 +412,7 @@ def test_sigkill_mid_run_then_recover_loses_at_most_about_a_second(tmp_path, pro
 
 
 def test_next_free_path(tmp_path):
-    from swarm.recorder import next_free_path
+    from swarm.recording.recorder import next_free_path
 
     p = tmp_path / "run.mcap"
     assert next_free_path(p) == p
@@ -423,9 +425,9 @@ def test_next_free_path(tmp_path):
 @pytest.mark.parametrize("handler", ["callback", "fifo"])
 def test_recorder_in_process_keeps_bad_payloads_as_they_came(tmp_path, fleet, handler):
     """A Recorder on an in-process session, fed by another session: the library API."""
-    from swarm import transport
     from swarm.messages import TruthFrame, TruthVehicle, encode
-    from swarm.recorder import Recorder
+    from swarm.net import transport
+    from swarm.recording.recorder import Recorder
 
     with transport.open_session() as rec_s, transport.open_session() as pub_s:
         with Recorder(rec_s, fleet, tmp_path / "r.mcap", viz_rate_hz=0, handler=handler) as recorder:
@@ -460,7 +462,6 @@ def test_recorder_process_survives_hostile_payloads_and_records_them_raw(tmp_pat
     payload is recorded as it came, each bad one counted once, and the recorder exits 0."""
     import zenoh
 
-    from swarm import transport
     from swarm.messages import (
         AgentState,
         AgentStatus,
@@ -471,6 +472,7 @@ def test_recorder_process_survives_hostile_payloads_and_records_them_raw(tmp_pat
         TruthVehicle,
         encode,
     )
+    from swarm.net import transport
 
     design = DesignRecord(
         fleet=fleet, scenario="hostile", stamp_ns=1, dims=2, positions=[[0.0, 0.0], [15.0, 0.0]],

@@ -24,18 +24,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from conftest import PY, REPO, new_fleet, wait_for  # noqa: E402
 from test_recorder import recorded_run  # noqa: E402
 
-from swarm import keys  # noqa: E402
-from swarm.mcap_io import RunWriter, iter_records, message_type_for_key, rewrite_fleet  # noqa: E402
 from swarm.messages import AgentState, ControlReport, decode, encode  # noqa: E402
-from swarm.replay import verify  # noqa: E402
+from swarm.net import keys  # noqa: E402
+from swarm.recording.mcap_io import RunWriter, iter_records, message_type_for_key, rewrite_fleet  # noqa: E402
+from swarm.recording.replay import verify  # noqa: E402
 
 THIS = str(Path(__file__).resolve())
-SWARM = [PY, "-m", "swarm.cli"]
+SWARM = [PY, "-m", "swarm"]
 
 
 def subscribe_main(argv: list[str]) -> int:
     """Record (key, sha1 of payload) of every sample on swarm/<fleet>/** until SIGTERM."""
-    from swarm import transport
+    from swarm.net import transport
 
     parser = argparse.ArgumentParser()
     parser.add_argument("fleet")
@@ -101,8 +101,8 @@ def test_replay_at_10x_delivers_every_sample_in_order(recording, procs, tmp_path
 @pytest.mark.slow
 def test_replay_topic_filter_and_viz_default(recording, tmp_path):
     """In-process: only the selected topics are republished; viz/ only on request."""
-    from swarm import transport
-    from swarm.replay import Progress, replay
+    from swarm.net import transport
+    from swarm.recording.replay import Progress, replay
 
     new = new_fleet("rf")
     got: list[str] = []
@@ -295,7 +295,7 @@ def test_record_and_verify_a_real_4_agent_run(procs, tmp_path):
     from test_recorder import start_recorder
 
     from swarm.messages import DesignEdge, DesignRecord, MuComponents, ScalingNone
-    from swarm.report import build_report
+    from swarm.recording.report import build_report
 
     fleet = new_fleet("real")
     square, edges, configs = _square_configs(fleet)

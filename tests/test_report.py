@@ -14,8 +14,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from swarm import keys, scaling  # noqa: E402
-from swarm.mcap_io import RunWriter  # noqa: E402
+from swarm.formation import scaling  # noqa: E402
 from swarm.messages import (  # noqa: E402
     ControlReport,
     DesignEdge,
@@ -29,10 +28,12 @@ from swarm.messages import (  # noqa: E402
     TruthVehicle,
     encode,
 )
-from swarm.plot import main as plot_main  # noqa: E402
-from swarm.plot import plot_run  # noqa: E402
-from swarm.report import build_report, format_report, load_design  # noqa: E402
-from swarm.report import main as report_main  # noqa: E402
+from swarm.net import keys  # noqa: E402
+from swarm.recording.mcap_io import RunWriter  # noqa: E402
+from swarm.recording.plot import main as plot_main  # noqa: E402
+from swarm.recording.plot import plot_run  # noqa: E402
+from swarm.recording.report import build_report, format_report, load_design  # noqa: E402
+from swarm.recording.report import main as report_main  # noqa: E402
 
 FLEET = "synth"
 SQUARE = np.array([[0.0, 0.0], [15.0, 0.0], [15.0, 15.0], [0.0, 15.0]])
@@ -242,7 +243,7 @@ def test_design_from_metadata_and_missing_design(tmp_path):
     assert given["formation"]["steady_state_max_abs_error_m"] < 1e-12
     scenario_file = Path(__file__).resolve().parents[1] / "scenarios" / "paper_square.toml"
     if scenario_file.exists():  # the formation core designs it when the recording has none
-        from swarm.scenario import load_scenario
+        from swarm.formation.scenario import load_scenario
 
         scn = load_scenario(scenario_file)
         rep = build_report(bare, scenario=scn)

@@ -8,8 +8,13 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from swarm.errors import RigidityError
-from swarm.graph import edges_from_ids, henneberg_framework, relative_vectors, unit_vectors
-from swarm.rigidity import (
+from swarm.formation.graph import (
+    edges_from_ids,
+    henneberg_framework,
+    relative_vectors,
+    unit_vectors,
+)
+from swarm.formation.rigidity import (
     bearing_rigidity_matrix,
     check_rigidity,
     degenerate_agents,

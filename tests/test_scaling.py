@@ -6,8 +6,15 @@ import numpy as np
 import pytest
 
 from swarm.errors import ScalingError
+from swarm.formation.scaling import (
+    ds_of_t,
+    min_scale,
+    rotation_factor,
+    s_of_t,
+    scale_of_t,
+    validate,
+)
 from swarm.messages import ScalingConstantRate, ScalingNone, ScalingRamp, ScalingSine
-from swarm.scaling import ds_of_t, min_scale, rotation_factor, s_of_t, scale_of_t, validate
 
 SPECS = [
     ScalingNone(),

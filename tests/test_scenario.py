@@ -8,12 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from swarm.design import design_formation
-from swarm.design_cli import main as design_main
+from swarm.commands.design import main as design_main
 from swarm.errors import ScenarioError, SwarmError
-from swarm.graph import henneberg_framework
-from swarm.messages import ScalingRamp, ScalingSine
-from swarm.scenario import (
+from swarm.formation.design import design_formation
+from swarm.formation.graph import henneberg_framework
+from swarm.formation.scenario import (
     SCENARIO_DIR,
     bundled,
     ground_positions_ned_m,
@@ -25,6 +24,7 @@ from swarm.scenario import (
     takeoff_altitudes_m,
     to_world_ned_m,
 )
+from swarm.messages import ScalingRamp, ScalingSine
 
 BAD = sorted((Path(__file__).parent / "data" / "bad_scenarios").glob("*.toml"))
 
@@ -115,7 +115,7 @@ def test_the_20_agent_file_is_what_the_generator_makes():
         + ")"
     )
     header = (
-        "A generated 20-agent 2D formation (tests/test_scenario.py regenerates and compares it):\n  swarm.scenario."
+        "A generated 20-agent 2D formation (tests/test_scenario.py regenerates and compares it):\n  swarm.formation.scenario."
         + call
     )
     text = henneberg_scenario_toml(20, 2, 39, header=header, **HENNEBERG_20)

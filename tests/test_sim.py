@@ -8,11 +8,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from swarm.design import fit_rigid_motion
+from swarm.formation.design import fit_rigid_motion
+from swarm.formation.scaling import ds_of_t, scale_of_t
+from swarm.formation.scenario import bundled, load_scenario
+from swarm.formation.sim import SimResult, main, simulate
 from swarm.messages import DesignRecord, TruthFrame, decode
-from swarm.scaling import ds_of_t, scale_of_t
-from swarm.scenario import bundled, load_scenario
-from swarm.sim import SimResult, main, simulate
 
 W_PAPER_RAD_S = 1 / 7.5
 
@@ -138,7 +138,7 @@ def test_sim_writes_the_run_directory(tmp_path, capsys):
     report = json.loads((out / "report.json").read_text())
     assert report["scenario"] == "paper-square" and report["agents"] == 4
     assert report["formation"]["steady_state_max_abs_error_m"] < 1e-6
-    from swarm.mcap_io import iter_records
+    from swarm.recording.mcap_io import iter_records
 
     truth = [
         decode(r.data, TruthFrame)

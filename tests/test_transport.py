@@ -10,9 +10,9 @@ import msgspec
 import pytest
 from conftest import PY, REPO, free_port_base, new_fleet, wait_for
 
-from swarm import keys, transport
 from swarm.errors import NoAgentError, TransportError
 from swarm.messages import AgentConfig, AgentState, CommandAck, FleetCommand, encode
+from swarm.net import keys, transport
 
 PEER = [PY, str(REPO / "tests" / "peer_tool.py")]
 
@@ -118,7 +118,7 @@ def test_two_fleets_do_not_see_each_other(session, procs):
 def test_clients_reach_each_other_through_swarm_router(procs):
     port = free_port_base(1)
     endpoint = f"tcp/127.0.0.1:{port}"
-    procs.start("router", [PY, "-m", "swarm.cli", "router", "--listen", endpoint, "--no-scouting"])
+    procs.start("router", [PY, "-m", "swarm", "router", "--listen", endpoint, "--no-scouting"])
     fleet = new_fleet("r")
     client = ["--zenoh-mode", "client", "--connect", endpoint, "--no-scouting"]
     opts = transport.ZenohOptions(mode="client", connect=(endpoint,), scouting=False)

@@ -25,15 +25,15 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 import scipy.linalg
 
-from swarm import law
 from swarm.errors import DesignError
-from swarm.graph import centroid_offsets, distances, incidence_matrix, unit_vectors
-from swarm.rigidity import DEGENERATE_SV, RANK_RTOL, direction_matrices
-from swarm.scaling import ds_of_t, rotation_factor
+from swarm.formation import law
+from swarm.formation.graph import centroid_offsets, distances, incidence_matrix, unit_vectors
+from swarm.formation.rigidity import DEGENERATE_SV, RANK_RTOL, direction_matrices
+from swarm.formation.scaling import ds_of_t, rotation_factor
 
 if TYPE_CHECKING:
+    from swarm.formation.scenario import Scenario
     from swarm.messages import ScalingSpec
-    from swarm.scenario import Scenario
 
 __all__ = [
     "Method",

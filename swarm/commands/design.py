@@ -14,11 +14,11 @@ from typing import Any
 
 import numpy as np
 
-from swarm.design import COMPONENTS, Design, design_formation, produced_velocities
 from swarm.errors import SwarmError
-from swarm.graph import neighbours
-from swarm.plan import omega_to_wire
-from swarm.scenario import Scenario, load_scenario
+from swarm.formation.design import COMPONENTS, Design, design_formation, produced_velocities
+from swarm.formation.graph import neighbours
+from swarm.formation.plan import omega_to_wire
+from swarm.formation.scenario import Scenario, load_scenario
 
 __all__ = ["design_json", "format_design", "main"]
 

@@ -38,18 +38,18 @@ from typing import Any
 import msgspec
 import zenoh
 
-from swarm import keys
 from swarm.errors import RecordingError, WireError
-from swarm.foxglove import VizBuilder
-from swarm.mcap_io import (
+from swarm.messages import DesignRecord, TruthFrame, decode
+from swarm.net import keys
+from swarm.net.transport import ZenohOptions, add_zenoh_args, declare_alive, open_session
+from swarm.recording.foxglove import VizBuilder
+from swarm.recording.mcap_io import (
     SCENARIO_METADATA,
     RunWriter,
     SeqGaps,
     fleet_of_topic,
     message_type_for_key,
 )
-from swarm.messages import DesignRecord, TruthFrame, decode
-from swarm.transport import ZenohOptions, add_zenoh_args, declare_alive, open_session
 
 __all__ = ["Recorder", "RecorderSummary", "next_free_path", "main", "SUMMARY_METADATA"]
 

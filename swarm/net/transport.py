@@ -31,7 +31,6 @@ from typing import Any, Generic, TypeVar
 import msgspec
 import zenoh
 
-from swarm import keys
 from swarm.errors import NoAgentError, TransportError, WireError
 from swarm.messages import (
     AgentConfig,
@@ -41,6 +40,7 @@ from swarm.messages import (
     decode,
     encode,
 )
+from swarm.net import keys
 
 __all__ = [
     "ZenohOptions",

@@ -25,11 +25,11 @@ from typing import Any, Literal
 import msgspec
 import numpy as np
 
-from swarm import scaling as scaling_signals
 from swarm.errors import RigidityError, ScalingError, ScenarioError
-from swarm.graph import Framework, edges_from_ids, edges_to_ids, henneberg_framework
+from swarm.formation import scaling as scaling_signals
+from swarm.formation.graph import Framework, edges_from_ids, edges_to_ids, henneberg_framework
+from swarm.formation.rigidity import RigidityReport, check_rigidity, rigidity_matrix
 from swarm.messages import ScalingNone, ScalingSpec
-from swarm.rigidity import RigidityReport, check_rigidity, rigidity_matrix
 
 __all__ = [
     "SCENARIO_DIR",
@@ -46,7 +46,7 @@ __all__ = [
     "henneberg_scenario_toml",
 ]
 
-SCENARIO_DIR = Path(__file__).resolve().parents[1] / "scenarios"
+SCENARIO_DIR = Path(__file__).resolve().parents[2] / "scenarios"
 COMPONENTS = ("translation", "rotation", "scaling")
 
 
@@ -570,7 +570,7 @@ def henneberg_scenario_toml(
     name = name or f"henneberg-{n_agents}-{dims}d-seed{seed}"
     header = options.pop(
         "header",
-        f"Generated: swarm.scenario.henneberg_scenario_toml({n_agents}, dims={dims}, seed={seed})"
+        f"Generated: swarm.formation.scenario.henneberg_scenario_toml({n_agents}, dims={dims}, seed={seed})"
         " (minimally rigid, Henneberg type-I).",
     )
     return scenario_toml(name, henneberg_framework(n_agents, dims, seed), header=header, **options)

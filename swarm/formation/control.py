@@ -36,8 +36,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from swarm import geo, law, scaling
+from swarm import geo
 from swarm.errors import DesignError, ScalingError
+from swarm.formation import law, scaling
 from swarm.messages import (
     AgentConfig,
     AgentState,

@@ -31,16 +31,8 @@ from typing import Annotated, Any
 import msgspec
 import numpy as np
 
-from swarm import scaling
 from swarm.errors import RecordingError, WireError
-from swarm.mcap_io import (
-    DESIGN_METADATA,
-    ReadState,
-    SeqGaps,
-    iter_records,
-    message_type_for_key,
-    read_metadata,
-)
+from swarm.formation import scaling
 from swarm.messages import (
     AgentState,
     AgentStatus,
@@ -49,6 +41,14 @@ from swarm.messages import (
     FleetCommand,
     TruthFrame,
     decode,
+)
+from swarm.recording.mcap_io import (
+    DESIGN_METADATA,
+    ReadState,
+    SeqGaps,
+    iter_records,
+    message_type_for_key,
+    read_metadata,
 )
 
 __all__ = ["RunData", "load_run", "load_design", "build_report", "format_report", "main"]
@@ -514,15 +514,15 @@ def _formation(run: RunData, geo: Geometry, settle_tol_m: float | None) -> dict[
 
 
 def _design_from_scenario(scenario: Any, run: RunData) -> DesignRecord | None:
-    """The design of a swarm.scenario.Scenario, when the recording holds none (the formation
+    """The design of a swarm.formation.scenario.Scenario, when the recording holds none (the formation
     core designs it the way the ground station does)."""
     if not hasattr(scenario, "positions_m"):
         return None
     from swarm.errors import SwarmError
 
     try:
-        from swarm.design import design_formation
-        from swarm.plan import make_design_record
+        from swarm.formation.design import design_formation
+        from swarm.formation.plan import make_design_record
 
         design = make_design_record(scenario, design_formation(scenario), "report")
     except (ImportError, SwarmError) as exc:
@@ -630,7 +630,7 @@ def build_report(
 ) -> dict[str, Any]:
     """The report.json of a run (docs/design.md keys, and more).
 
-    scenario: optional; a DesignRecord replaces the recorded design; a swarm.scenario.Scenario
+    scenario: optional; a DesignRecord replaces the recorded design; a swarm.formation.scenario.Scenario
     names the run and supplies the design only when none was recorded (the recording's design
     is authoritative). A run without a design or
     without truth gets the formation keys with null values, and a warning.

@@ -27,18 +27,19 @@ from typing import Literal
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from swarm import keys, law
 from swarm.clock import NS_PER_S, Clock, WallClock
-from swarm.design import Design, design_formation
 from swarm.errors import SwarmError
-from swarm.messages import TruthFrame, TruthVehicle
-from swarm.scaling import scale_of_t
-from swarm.scenario import (
+from swarm.formation import law
+from swarm.formation.design import Design, design_formation
+from swarm.formation.scaling import scale_of_t
+from swarm.formation.scenario import (
     Scenario,
     load_scenario,
     to_world_ned_m,
     velocity_to_world_ned_m_s,
 )
+from swarm.messages import TruthFrame, TruthVehicle
+from swarm.net import keys
 
 __all__ = ["Mode", "SimResult", "simulate", "write_run", "main", "TRUTH_HZ", "PLANT_HZ"]
 
@@ -232,10 +233,10 @@ def write_run(
     result: SimResult, out_dir: Path, *, fleet: str = "sim", clock: Clock | None = None
 ) -> dict:
     """run.mcap, report.json, formation.png (and logs/sim.log) of a simulation; returns the report."""
-    from swarm.mcap_io import RunWriter
-    from swarm.plan import make_design_record
-    from swarm.plot import plot_run
-    from swarm.report import build_report
+    from swarm.formation.plan import make_design_record
+    from swarm.recording.mcap_io import RunWriter
+    from swarm.recording.plot import plot_run
+    from swarm.recording.report import build_report
 
     clock = clock or WallClock()
     out_dir = Path(out_dir)

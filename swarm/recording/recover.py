@@ -18,7 +18,7 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from swarm.errors import RecordingError
-from swarm.mcap_io import ReadState, raw_records
+from swarm.recording.mcap_io import ReadState, raw_records
 
 __all__ = ["RecoverResult", "recover", "default_output", "main"]
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from swarm.errors import RecordingError
-from swarm.report import Geometry, RunData, edge_geometry, load_run
+from swarm.recording.report import Geometry, RunData, edge_geometry, load_run
 
 __all__ = ["plot_run", "main"]
 

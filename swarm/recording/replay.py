@@ -8,7 +8,7 @@ republished unless --include-viz. Replay waits (--wait) for a subscriber to matc
 starts, so a listener that is already up gets every sample; all samples go reliable/blocking.
 
 --verify recomputes every recorded control tick of a running agent with the agents' own pure
-step (swarm.control.replay_command -> compute_command) from the recorded inputs: the own and
+step (swarm.formation.control.replay_command -> compute_command) from the recorded inputs: the own and
 neighbour states the report names by (agent, seq, stamp) on agent/*/state, the configuration
 on agent/<id>/config/active with the report's config_id, and the mission epoch t0 from the
 recorded start command or the agent's status. It prints, per agent, the largest difference
@@ -29,17 +29,8 @@ from typing import Any, TextIO
 import msgspec
 import numpy as np
 
-from swarm import keys
 from swarm.clock import Clock, WallClock
 from swarm.errors import RecordingError, SwarmError, WireError
-from swarm.mcap_io import (
-    fleet_of_topic,
-    iter_records,
-    message_type_for_key,
-    rewrite_fleet,
-    summarize,
-    topic_matches,
-)
 from swarm.messages import (
     AgentConfig,
     AgentState,
@@ -48,6 +39,15 @@ from swarm.messages import (
     FleetCommand,
     NeighbourInput,
     decode,
+)
+from swarm.net import keys
+from swarm.recording.mcap_io import (
+    fleet_of_topic,
+    iter_records,
+    message_type_for_key,
+    rewrite_fleet,
+    summarize,
+    topic_matches,
 )
 
 __all__ = [
@@ -286,7 +286,7 @@ def verify(
     re-simulated: it is named, and counted against max_missing_ratio (default 0: any missing
     input fails; live states are best effort, so a real recording may lack a few).
     """
-    from swarm.control import replay_command
+    from swarm.formation.control import replay_command
 
     states: dict[tuple[int, int, int], bytes] = {}
     configs: dict[int, dict[int, AgentConfig]] = {}
@@ -420,7 +420,7 @@ def verify(
 
 def main(argv: list[str]) -> int:
     """`swarm replay FILE [--speed X] [--topics ...] [--fleet NEW] [--verify]`"""
-    from swarm.transport import ZenohOptions, add_zenoh_args, open_session
+    from swarm.net.transport import ZenohOptions, add_zenoh_args, open_session
 
     parser = argparse.ArgumentParser(prog="swarm replay", description=__doc__.split("\n")[0])
     parser.add_argument("file", type=Path)

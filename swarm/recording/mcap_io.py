@@ -34,7 +34,6 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
-from swarm import keys
 from swarm.errors import RecordingError, WireError
 from swarm.messages import (
     AgentConfig,
@@ -49,6 +48,7 @@ from swarm.messages import (
     encode,
     json_schema,
 )
+from swarm.net import keys
 
 __all__ = [
     "RunWriter",
@@ -83,7 +83,7 @@ _LIBRARY = "swarm-scaling mcap_io"
 # A record longer than this in a truncated file is a garbage length, not data.
 _RECORD_SIZE_LIMIT = 1 << 30
 
-# The key suffixes, derived from swarm.keys (the one place keys are built) with placeholders.
+# The key suffixes, derived from swarm.net.keys (the one place keys are built) with placeholders.
 _F, _ID = "F", 1
 _AGENT_PREFIX = keys.agent_state(_F, _ID).rsplit("/", 1)[0] + "/"
 _FLEET_PREFIX = keys.fleet_root(_F) + "/"
@@ -158,7 +158,7 @@ def schema_for_key(key: str, schema_type: type | None = None) -> tuple[str, byte
         return f"swarm.{kind.__name__}", json.dumps(json_schema(kind)).encode()
     fox = _foxglove_name_for_key(key)
     if fox is not None:
-        from swarm.foxglove import schema_bytes
+        from swarm.recording.foxglove import schema_bytes
 
         return fox, schema_bytes(fox)
     return "swarm.Untyped", b'{"description": "JSON of a key outside the swarm layout"}'

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from swarm.errors import RigidityError
-from swarm.graph import degrees, distances, relative_vectors, unit_vectors
+from swarm.formation.graph import degrees, distances, relative_vectors, unit_vectors
 
 __all__ = [
     "RANK_RTOL",

@@ -21,8 +21,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from swarm import keys, transport
 from swarm.errors import LaunchError, SwarmError
+from swarm.net import keys, transport
 
 __all__ = ["main", "main_demo", "RunPlan", "Child", "plan_commands", "DEFAULT_DEMO_DURATION_S"]
 
@@ -74,21 +74,21 @@ def plan_commands(plan: RunPlan) -> list[Child]:
     def key_args(vehicle: int | None) -> list[str]:
         if plan.mavlink_keys is None:
             return []
-        from swarm.security import mavlink_key_path
+        from swarm.net.security import mavlink_key_path
 
         path = plan.mavlink_keys if vehicle is None else mavlink_key_path(plan.mavlink_keys, vehicle)
         return ["--mavlink-key", str(path)]
 
     children: list[Child] = []
     if plan.router_endpoint:
-        router = _py("swarm.cli") + ["router", "--listen", plan.router_endpoint, "--no-scouting"]
+        router = _py("swarm") + ["router", "--listen", plan.router_endpoint, "--no-scouting"]
         if plan.secure_configs is not None:
             router += ["--zenoh-config", str(plan.secure_configs["router"])]
         children.append(Child("router", router))
     children.append(
         Child(
             "recorder",
-            _py("swarm.cli")
+            _py("swarm")
             + ["record", "--fleet", plan.fleet, "--out", str(plan.out / "run.mcap")]
             + ["--scenario", str(plan.scenario)]
             + zargs("recorder"),
@@ -353,7 +353,7 @@ def _prepare_out(out: Path, overwrite: bool) -> None:
 
 
 def run(args: argparse.Namespace, scenario_path: Path) -> int:
-    from swarm.scenario import load_scenario
+    from swarm.formation.scenario import load_scenario
 
     scenario = load_scenario(scenario_path)  # refuse a bad scenario before anything starts
     stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -374,7 +374,7 @@ def run(args: argparse.Namespace, scenario_path: Path) -> int:
     if args.secure or args.tls:
         import tempfile
 
-        from swarm import security
+        from swarm.net import security
 
         # Secrets stay out of the run directory (it is meant to be shared).
         secrets = tempfile.TemporaryDirectory(prefix="swarm-secure-")
@@ -425,8 +425,8 @@ def run(args: argparse.Namespace, scenario_path: Path) -> int:
     report: dict = {}
     if mcap.exists():
         try:
-            from swarm.plot import plot_run
-            from swarm.report import build_report
+            from swarm.recording.plot import plot_run
+            from swarm.recording.report import build_report
 
             report = build_report(mcap, scenario=scenario)
             (out / "report.json").write_text(json.dumps(report, indent=2))
@@ -490,7 +490,7 @@ def main(argv: list[str]) -> int:
 
 
 def main_demo(argv: list[str]) -> int:
-    from swarm.scenario import bundled
+    from swarm.formation.scenario import bundled
 
     args = _parser("swarm demo", demo=True).parse_args(argv)
     return run(args, bundled("paper_square.toml"))

@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from swarm.design import Design
+from swarm.formation.design import Design
+from swarm.formation.scenario import Scenario, takeoff_altitudes_m
 from swarm.messages import AgentConfig, ConfigEdge, DesignEdge, DesignRecord, MuComponents
-from swarm.scenario import Scenario, takeoff_altitudes_m
 
 __all__ = ["make_design_record", "make_agent_configs", "omega_to_wire"]
 

@@ -1,7 +1,7 @@
 """Foxglove-ready views of the ground truth: foxglove.SceneUpdate and foxglove.PosesInFrame.
 
 The recorder derives them from swarm/<fleet>/plant/truth and writes them on the viz/ keys with
-the official JSON schemas (copied into swarm/foxglove_schemas/, names exactly
+the official JSON schemas (copied into swarm/recording/foxglove_schemas/, names exactly
 "foxglove.SceneUpdate" / "foxglove.PosesInFrame"), so a run opens in Foxglove's 3D panel as is.
 
 Frame: Foxglove (like ROS) expects x forward/east, z up, so truth positions in world NED are
@@ -21,9 +21,10 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from swarm import keys, scaling
 from swarm.errors import RecordingError
+from swarm.formation import scaling
 from swarm.messages import DesignRecord, TruthFrame
+from swarm.net import keys
 
 __all__ = [
     "SCENE_UPDATE",
