@@ -31,7 +31,6 @@ from typing import Any
 import numpy as np
 from conftest import PY, free_port_base, new_fleet, wait_for
 
-from swarm.commands.run import convergence_failure
 from swarm.errors import WireError
 from swarm.formation import scaling
 from swarm.messages import (
@@ -48,6 +47,7 @@ from swarm.messages import (
 )
 from swarm.net import keys, transport
 from swarm.recording import report
+from swarm.recording.report import convergence_failure
 
 __all__ = [
     "FleetHarness",
@@ -495,7 +495,7 @@ def check_steady_state(m: FormationMetrics, label: str, tol_m: float = 0.05) -> 
         f" rad/s, side {m.side_kept_m.min():.2f}..{m.side_kept_m.max():.2f} m outside stalls"
     )
     print(text)
-    # The judgement of `swarm run` (swarm.commands.run.convergence_failure), on the truth seen here.
+    # The judgement of `swarm run` (swarm.recording.report.convergence_failure), on the truth seen here.
     why = convergence_failure(
         {
             "steady_state_max_abs_error_m": m.raw_steady_state_max_abs_error_m,

@@ -12,7 +12,7 @@ import pytest
 from conftest import PY, REPO, free_port_base, new_fleet, wait_for
 from harness import STRICT
 
-from swarm.commands.run import convergence_failure
+from swarm.recording.report import convergence_failure
 
 pytestmark = pytest.mark.slow
 

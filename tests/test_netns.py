@@ -231,7 +231,7 @@ def test_compose_topology_in_namespaces(netns_ok, procs: Procs, fleet: str, tmp_
     print(f"\nnetns run: steady-state max |e| {error_m} m, machine stalls {form.get('machine_stalls')},"
           f" wall {wall_s:.1f} s")
     # Converged as `swarm run` judges it (outside the machine's stalls when one took it over).
-    from swarm.commands.run import convergence_failure
+    from swarm.recording.report import convergence_failure
 
     assert not convergence_failure(form, CONVERGED_M), (convergence_failure(form, CONVERGED_M), form)
 

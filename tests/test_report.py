@@ -14,6 +14,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from swarm.commands.plot import main as plot_main  # noqa: E402
+from swarm.commands.report import main as report_main  # noqa: E402
 from swarm.formation import scaling  # noqa: E402
 from swarm.messages import (  # noqa: E402
     ControlReport,
@@ -30,10 +32,9 @@ from swarm.messages import (  # noqa: E402
 )
 from swarm.net import keys  # noqa: E402
 from swarm.recording.mcap_io import RunWriter  # noqa: E402
-from swarm.recording.plot import main as plot_main  # noqa: E402
 from swarm.recording.plot import plot_run  # noqa: E402
-from swarm.recording.report import build_report, format_report, load_design  # noqa: E402
-from swarm.recording.report import main as report_main  # noqa: E402
+from swarm.recording.report import build_report, format_report  # noqa: E402
+from swarm.recording.rundata import load_design  # noqa: E402
 
 FLEET = "synth"
 SQUARE = np.array([[0.0, 0.0], [15.0, 0.0], [15.0, 15.0], [0.0, 15.0]])

@@ -23,6 +23,7 @@ from pathlib import Path
 
 from swarm.errors import LaunchError, SwarmError
 from swarm.net import keys, transport
+from swarm.recording.report import convergence_failure
 
 __all__ = ["main", "main_demo", "RunPlan", "Child", "plan_commands", "DEFAULT_DEMO_DURATION_S"]
 
@@ -444,40 +445,6 @@ def run(args: argparse.Namespace, scenario_path: Path) -> int:
         return 1
     print(f"swarm run: converged; run directory {out}")
     return 0
-
-
-def convergence_failure(form: dict, tol_m: float) -> str:
-    """Why the run did not converge ('' if it did), from the report's formation section.
-
-    A steady-state max |e| below tol_m converged. Above it, the run is judged outside the
-    machine's stalls (report formation.machine_stalls: a freeze of the machine makes the
-    vehicles fly their last commands, which no controller can help): the maximum there must be
-    < tol_m, the raw maximum no more than tol_m plus what the longest freeze explains, and the
-    stalls may not cover half the window.
-    """
-    error = form.get("steady_state_max_abs_error_m")
-    if error is None:
-        return "no steady-state error: no truth or no design recorded"
-    if error < tol_m:
-        return ""
-    stalls = form.get("machine_stalls") or {}
-    if not stalls.get("count"):
-        return f"steady-state max |e| {error:.4g} m, tolerance {tol_m:g} m"
-    outside = stalls.get("steady_state_max_abs_error_m_outside")
-    if stalls.get("excluded_fraction", 1.0) >= 0.5 or outside is None:
-        return (
-            f"the machine stalled through {100 * stalls.get('excluded_fraction', 1.0):.0f}% of the"
-            f" steady-state window ({stalls['count']} stalls): nothing to judge"
-        )
-    if not outside < tol_m:
-        return f"steady-state max |e| {outside:.4g} m outside the machine's stalls, tolerance {tol_m:g} m"
-    allowance = stalls.get("freeze_allowance_m") or 0.0
-    if not error < tol_m + allowance:
-        return (
-            f"steady-state max |e| {error:.4g} m, more than the tolerance {tol_m:g} m plus the"
-            f" {allowance:.3g} m the longest freeze ({1e3 * stalls['longest_s']:.0f} ms) explains"
-        )
-    return ""
 
 
 def scenario_agent_count(scenario) -> int:

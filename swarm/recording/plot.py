@@ -1,6 +1,6 @@
-"""`swarm plot FILE [-o PNG]`: the paper's figure for a recorded run (matplotlib, Agg).
+"""The paper's figure for a recorded run (matplotlib, Agg); `swarm plot` is swarm.commands.plot.
 
-Four panels, all from the recording (swarm/report.py reads it):
+Four panels, all from the recording (swarm.recording.rundata reads it, report computes the edges):
 1. trajectories in the scenario plane (x = north, y = east; 3D runs projected on it), start
    points (t = 0) marked 'x', and the desired shape dashed at two instants (the smallest and
    largest scale 1 + s(t) of the run; the final instant only without scaling), each fitted by
@@ -12,15 +12,14 @@ Four panels, all from the recording (swarm/report.py reads it):
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
 
-from swarm.errors import RecordingError
-from swarm.recording.report import Geometry, RunData, edge_geometry, load_run
+from swarm.recording.report import Geometry, edge_geometry
+from swarm.recording.rundata import RunData, load_run
 
-__all__ = ["plot_run", "main"]
+__all__ = ["plot_run"]
 
 
 def _fit(shape: np.ndarray, actual: np.ndarray) -> np.ndarray:
@@ -163,16 +162,3 @@ def plot_run(mcap_path: str | Path, png_path: str | Path, *, run: RunData | None
     finally:
         plt.close(fig)
     return out
-
-
-def main(argv: list[str]) -> int:
-    """`swarm plot FILE [-o PNG]`"""
-    parser = argparse.ArgumentParser(prog="swarm plot", description=__doc__.split("\n")[0])
-    parser.add_argument("file", type=Path)
-    parser.add_argument("-o", "--out", type=Path, help="default: formation.png beside FILE")
-    args = parser.parse_args(argv)
-    if not args.file.exists():
-        raise RecordingError(f"{args.file}: no such file")
-    out = plot_run(args.file, args.out or args.file.with_name("formation.png"))
-    print(f"wrote {out}")
-    return 0

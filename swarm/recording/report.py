@@ -1,14 +1,10 @@
-"""`swarm report FILE [--json]`: the metrics of a recorded run (report.json).
+"""The metrics of a recorded run (report.json), and the judgement of convergence.
 
-Everything is measured from the recording itself:
-- the design (shape p*, edges with d_k*, motion, scaling) from the swarm/<fleet>/ground/design
-  channel, else from the MCAP metadata "design";
-- the formation from the ground truth (swarm/<fleet>/plant/truth; t = seconds since t0, null
-  before the start, positions in world NED, 2D scenarios in the north-east plane with scenario
-  x = north, y = east): e_k(t) = ||z_k(t)|| - (1 + s(t)) d_k*;
+Everything is measured from the recording itself, as swarm.recording.rundata reads it:
+- the formation from the ground truth: e_k(t) = ||z_k(t)|| - (1 + s(t)) d_k*;
 - the loop from the agents' control reports (absent in a one-process simulation: null values);
-- message counts, missing sequence numbers and undecodable messages (garbage that crossed the
-  wire and was recorded as it came) per topic.
+- message counts, missing sequence numbers and undecodable messages per topic.
+The command line front-end is swarm.commands.report (`swarm report FILE [--json]`).
 
 The mission is the truth with t >= 0, up to the first stop/land command after the start (when
 one is recorded). "The last half of the run" is t >= t_first + (t_last - t_first) / 2 of it.
@@ -20,242 +16,31 @@ and dot products in 2D, Kabsch in 3D), summed over the last half and divided by 
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
-import msgspec
 import numpy as np
 
-from swarm.errors import RecordingError, WireError
 from swarm.formation import scaling
-from swarm.messages import (
-    AgentState,
-    AgentStatus,
-    ControlReport,
-    DesignRecord,
-    FleetCommand,
-    TruthFrame,
-    decode,
-)
-from swarm.recording.mcap_io import (
-    DESIGN_METADATA,
-    ReadState,
-    SeqGaps,
-    iter_records,
-    message_type_for_key,
-    read_metadata,
-)
+from swarm.messages import DesignRecord
+from swarm.recording.rundata import RunData, iter_control_heads, load_run
 
-__all__ = ["RunData", "load_run", "load_design", "build_report", "format_report", "main"]
-
-
-# The control-report numbers the report keeps in int64 arrays: a bigger one (valid JSON, but
-# garbage) makes the message undecodable here instead of an OverflowError in the metrics.
-_Int64 = Annotated[int, msgspec.Meta(ge=-(2**63), le=2**63 - 1)]
-_StampNs = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
-
-
-class _Head(msgspec.Struct):
-    seq: int | None = None
-
-
-class _Nb(msgspec.Struct):
-    agent_id: int
-    seq: int
-    stamp_ns: int
-
-
-class _Timing(msgspec.Struct):
-    period_s: float = 0.0
-    jitter_s: float = 0.0
-    compute_s: float = 0.0
-    data_age_s: float = 0.0
-    deadline_missed: bool = False
-
-
-class _ControlHead(msgspec.Struct):
-    """What the report reads of a ControlReport (the rest is skipped by the decoder)."""
-
-    agent_id: int
-    seq: _Int64
-    stamp_ns: _StampNs
-    t_s: float | None = None
-    neighbours: list[_Nb] = []
-    timing: _Timing = msgspec.field(default_factory=_Timing)
-    holding: bool = False
-
-
-_head_dec = msgspec.json.Decoder(_Head)
-_control_dec = msgspec.json.Decoder(_ControlHead)
-# What a decode of a recorded payload raises on garbage (RecursionError: nesting deeper than the
-# interpreter's limit, met while skipping the fields the partial decoders do not read).
-_UNDECODABLE = (WireError, msgspec.DecodeError, msgspec.ValidationError, RecursionError)
-
-
-@dataclass
-class AgentLoop:
-    seq: list[int] = field(default_factory=list)
-    stamp_ns: list[int] = field(default_factory=list)
-    t_s: list[float] = field(default_factory=list)
-    period_s: list[float] = field(default_factory=list)
-    compute_s: list[float] = field(default_factory=list)
-    data_age_s: list[float] = field(default_factory=list)
-    missed: list[bool] = field(default_factory=list)
-    neighbour_age_s: list[float] = field(default_factory=list)
-
-
-@dataclass
-class RunData:
-    """What one pass over a run file gathers for the report and the plot."""
-
-    path: str
-    design: DesignRecord | None = None
-    ids: list[int] = field(default_factory=list)
-    truth_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    truth_stamp_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    truth_pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))
-    loops: dict[int, AgentLoop] = field(default_factory=dict)
-    state_latency_ns: list[int] = field(default_factory=list)
-    counts: dict[str, int] = field(default_factory=dict)
-    undecodable: dict[str, int] = field(default_factory=dict)
-    gaps: SeqGaps = field(default_factory=SeqGaps)
-    first_log_ns: int | None = None
-    last_log_ns: int | None = None
-    t0_ns: int | None = None
-    end_ns: int | None = None  # the first stop/land command after the start, if any
-    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
-    read_state: ReadState = field(default_factory=ReadState)
-    warnings: list[str] = field(default_factory=list)
-
-
-def _design_from_metadata(meta: dict[str, dict[str, str]]) -> DesignRecord | None:
-    record = meta.get(DESIGN_METADATA)
-    if not record or "json" not in record:
-        return None
-    try:
-        return decode(record["json"], DesignRecord)
-    except WireError:
-        return None
-
-
-def load_design(path: str | Path) -> DesignRecord | None:
-    """The last DesignRecord on a ground/design channel, else the metadata "design"."""
-    design = None
-    for rec in iter_records(path, lambda t: message_type_for_key(t) is DesignRecord):
-        try:
-            design = decode(rec.data, DesignRecord)
-        except WireError:
-            continue
-    return design if design is not None else _design_from_metadata(read_metadata(path))
-
-
-def load_run(path: str | Path) -> RunData:
-    """One pass over the file (complete or truncated)."""
-    run = RunData(path=str(path))
-    frames: list[TruthFrame] = []
-    for rec in iter_records(path, state=run.read_state):
-        topic = rec.topic
-        run.counts[topic] = run.counts.get(topic, 0) + 1
-        if run.first_log_ns is None or rec.log_time_ns < run.first_log_ns:
-            run.first_log_ns = rec.log_time_ns
-        if run.last_log_ns is None or rec.log_time_ns > run.last_log_ns:
-            run.last_log_ns = rec.log_time_ns
-        kind = message_type_for_key(topic)
-        try:
-            if kind is TruthFrame:
-                frames.append(decode(rec.data, TruthFrame))
-            elif kind is ControlReport:
-                c = _control_dec.decode(rec.data)
-                run.gaps.see(topic, c.seq)
-                _add_control(run, c)
-            elif kind is AgentState:
-                run.state_latency_ns.append(rec.log_time_ns - rec.publish_time_ns)
-                head = _head_dec.decode(rec.data)
-                if head.seq is not None:
-                    run.gaps.see(topic, head.seq)
-            elif kind is DesignRecord:
-                run.design = decode(rec.data, DesignRecord)
-            elif kind is FleetCommand:
-                cmd = decode(rec.data, FleetCommand)
-                if cmd.kind == "start" and cmd.t0_ns is not None:
-                    run.t0_ns = cmd.t0_ns
-                    run.end_ns = None
-                elif cmd.kind in ("stop", "land") and run.t0_ns is not None:
-                    if run.end_ns is None and cmd.issued_ns > run.t0_ns:
-                        run.end_ns = cmd.issued_ns
-            elif kind is AgentStatus:
-                status = decode(rec.data, AgentStatus)
-                if run.t0_ns is None and status.mission_t0_ns is not None:
-                    run.t0_ns = status.mission_t0_ns
-        except _UNDECODABLE:
-            run.undecodable[topic] = run.undecodable.get(topic, 0) + 1
-    run.metadata = read_metadata(path)
-    if run.design is None:
-        run.design = _design_from_metadata(run.metadata)
-    if run.read_state.truncated:
-        run.warnings.append(f"file is truncated ({run.read_state.error}); run `swarm recover`")
-    _stack_truth(run, frames)
-    return run
-
-
-def _add_control(run: RunData, c: _ControlHead) -> None:
-    loop = run.loops.setdefault(c.agent_id, AgentLoop())
-    loop.seq.append(c.seq)
-    loop.stamp_ns.append(c.stamp_ns)
-    loop.t_s.append(math.nan if c.t_s is None else c.t_s)
-    loop.period_s.append(c.timing.period_s)
-    loop.compute_s.append(c.timing.compute_s)
-    loop.data_age_s.append(c.timing.data_age_s)
-    loop.missed.append(c.timing.deadline_missed)
-    for nb in c.neighbours:
-        loop.neighbour_age_s.append((c.stamp_ns - nb.stamp_ns) / 1e9)
-
-
-def _stack_truth(run: RunData, frames: list[TruthFrame]) -> None:
-    """The mission part of the truth: 0 <= t, and before the stop/land command if recorded."""
-    started = [f for f in frames if f.t is not None and f.t >= 0.0]
-    if run.end_ns is not None:
-        before = len(started)
-        started = [f for f in started if f.stamp_ns <= run.end_ns]
-        if len(started) < before:
-            run.warnings.append(
-                f"{before - len(started)} truth frames after the stop command are not the mission"
-            )
-    if not started:
-        if frames:
-            run.warnings.append("truth has no frame after the start (t is null throughout)")
-        return
-    started.sort(key=lambda f: f.t)
-    ids = sorted(v.id for v in started[0].vehicles)
-    rows, times, stamps = [], [], []
-    skipped = repeated = 0
-    for f in started:
-        if times and f.t <= times[-1]:
-            repeated += 1  # same mission time twice: keep the first (no zero-length steps)
-            continue
-        by_id = {v.id: v.position for v in f.vehicles}
-        if sorted(by_id) != ids:
-            skipped += 1
-            continue
-        rows.append([(list(by_id[i]) + [0.0, 0.0, 0.0])[:3] for i in ids])
-        times.append(f.t)
-        stamps.append(f.stamp_ns)
-    if skipped:
-        run.warnings.append(f"{skipped} truth frames with a different vehicle set were skipped")
-    if repeated:
-        run.warnings.append(f"{repeated} truth frames repeating a mission time were skipped")
-    run.ids = ids
-    run.truth_t = np.asarray(times, dtype=float)
-    run.truth_stamp_ns = np.asarray(stamps, dtype=np.int64)
-    run.truth_pos = np.asarray(rows, dtype=float)
-
-
-# --- metrics --------------------------------------------------------------------------------
+__all__ = [
+    "Geometry",
+    "STALL_GAP_S",
+    "STALL_SETTLE_S",
+    "build_report",
+    "control_latencies",
+    "convergence_failure",
+    "edge_geometry",
+    "format_report",
+    "freeze_allowance_m",
+    "stall_intervals",
+]
 
 
 def _pct(values: list[float] | np.ndarray, q: float, scale: float = 1.0) -> float | None:
@@ -455,7 +240,7 @@ def _formation(run: RunData, geo: Geometry, settle_tol_m: float | None) -> dict[
         if span > 0:
             vec = np.sum(steps[step_in], axis=0) / span
             measured = float(np.linalg.norm(vec))
-    # Constant mu_omega makes the rate w / (1 + s(t)) (NOTES.md 7) unless compensated.
+    # Constant mu_omega makes the rate w / (1 + s(t)) (docs/paper-notes.md item 7) unless compensated.
     mid_scale = (geo.scale[1:] + geo.scale[:-1]) / 2.0
     if span > 0:
         factor = 1.0 if design.scale_compensated_rotation else 1.0 / mid_scale[step_in]
@@ -683,6 +468,61 @@ def build_report(
     )
 
 
+def convergence_failure(form: dict, tol_m: float) -> str:
+    """Why the run did not converge ('' if it did), from the report's formation section.
+
+    A steady-state max |e| below tol_m converged. Above it, the run is judged outside the
+    machine's stalls (report formation.machine_stalls: a freeze of the machine makes the
+    vehicles fly their last commands, which no controller can help): the maximum there must be
+    < tol_m, the raw maximum no more than tol_m plus what the longest freeze explains, and the
+    stalls may not cover half the window.
+    """
+    error = form.get("steady_state_max_abs_error_m")
+    if error is None:
+        return "no steady-state error: no truth or no design recorded"
+    if error < tol_m:
+        return ""
+    stalls = form.get("machine_stalls") or {}
+    if not stalls.get("count"):
+        return f"steady-state max |e| {error:.4g} m, tolerance {tol_m:g} m"
+    outside = stalls.get("steady_state_max_abs_error_m_outside")
+    if stalls.get("excluded_fraction", 1.0) >= 0.5 or outside is None:
+        return (
+            f"the machine stalled through {100 * stalls.get('excluded_fraction', 1.0):.0f}% of the"
+            f" steady-state window ({stalls['count']} stalls): nothing to judge"
+        )
+    if not outside < tol_m:
+        return f"steady-state max |e| {outside:.4g} m outside the machine's stalls, tolerance {tol_m:g} m"
+    allowance = stalls.get("freeze_allowance_m") or 0.0
+    if not error < tol_m + allowance:
+        return (
+            f"steady-state max |e| {error:.4g} m, more than the tolerance {tol_m:g} m plus the"
+            f" {allowance:.3g} m the longest freeze ({1e3 * stalls['longest_s']:.0f} ms) explains"
+        )
+    return ""
+
+
+def control_latencies(mcap_path: str | Path) -> dict[str, Any]:
+    """Neighbour-state-to-setpoint latency over the mission: for every control report and every
+    neighbour state it used, (control instant + compute time) - the state's stamp, in ms."""
+    lat_ms: list[float] = []
+    holding = reports = 0
+    for c in iter_control_heads(mcap_path):
+        if c.t_s is None or c.t_s < 0:
+            continue
+        reports += 1
+        holding += c.holding
+        sent_ns = c.stamp_ns + c.timing.compute_s * 1e9
+        lat_ms.extend((sent_ns - nb.stamp_ns) / 1e6 for nb in c.neighbours)
+    arr = np.asarray(lat_ms, dtype=float)
+    return {
+        "p50": float(np.percentile(arr, 50)) if arr.size else None,
+        "p99": float(np.percentile(arr, 99)) if arr.size else None,
+        "reports": reports,
+        "holding_reports": holding,
+    }
+
+
 def _fmt(x: Any, unit: str = "", digits: int = 4) -> str:
     if x is None:
         return "-"
@@ -762,21 +602,3 @@ def _jsonable(obj: Any) -> Any:
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     return obj
-
-
-def main(argv: list[str]) -> int:
-    """`swarm report FILE [--json] [-o report.json]`"""
-    parser = argparse.ArgumentParser(prog="swarm report", description=__doc__.split("\n")[0])
-    parser.add_argument("file", type=Path)
-    parser.add_argument("--json", action="store_true", help="print report.json to stdout")
-    parser.add_argument("-o", "--out", type=Path, help="also write the JSON here")
-    parser.add_argument("--settle-tol", type=float, help="settling threshold, m")
-    args = parser.parse_args(argv)
-    if not args.file.exists():
-        raise RecordingError(f"{args.file}: no such file")
-    rep = _jsonable(build_report(args.file, settle_tol_m=args.settle_tol))
-    text = json.dumps(rep, indent=2)
-    if args.out is not None:
-        args.out.write_text(text + "\n")
-    print(text if args.json else format_report(rep))
-    return 0
