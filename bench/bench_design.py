@@ -1,6 +1,6 @@
 """Formation core: design time by method and fleet size, and one-process simulation speed.
 
-- design, per-agent method (NOTES.md item 6): n = 100, 1,000, 10,000 agents (2D and 3D);
+- design, per-agent method (docs/paper-notes.md item 6): n = 100, 1,000, 10,000 agents (2D and 3D);
 - design, the paper's kernel method: n = 25, 50, 100, ... doubling while a design stays under
   --kernel-limit seconds (the first size over the limit is reported and ends the series);
 - rigidity check of the same frameworks (the scenario validation's cost);

@@ -54,7 +54,7 @@ pytestmark = pytest.mark.slow
 
 def expected_angular_velocity(w: float, cfg: AgentConfig, t_s: np.ndarray) -> float:
     """Mean turn rate over [t_s[0], t_s[-1]]: w, or the mean of w / (1 + s(t)) when the
-    rotation is not scale-compensated (NOTES.md item 7; the paper's scenario is not)."""
+    rotation is not scale-compensated (docs/paper-notes.md item 7; the paper's scenario is not)."""
     if cfg.scale_compensated_rotation:
         return w
     t = np.linspace(t_s[0], t_s[-1], 20001)

@@ -1,5 +1,5 @@
 """Motion-parameter design: the paper's kernel method, the per-agent method, explicit vectors,
-and the plan the ground station sends (NOTES.md items 1-6)."""
+and the plan the ground station sends (docs/paper-notes.md items 1-6)."""
 
 from __future__ import annotations
 
@@ -40,7 +40,7 @@ TETRA_EDGES = edges_from_ids([[1, 2], [1, 3], [1, 4], [2, 3], [2, 4], [3, 4]])
 
 
 def t_times(params: EdgeParameters, positions=SQUARE_M, edges=PAPER_EDGES) -> np.ndarray:
-    """T(zhat*) [mu; mu_tilde]: the velocities the parameters give (NOTES.md item 4)."""
+    """T(zhat*) [mu; mu_tilde]: the velocities the parameters give (docs/paper-notes.md item 4)."""
     return transfer_matrix(positions, edges) @ params.stacked
 
 

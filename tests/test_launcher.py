@@ -37,7 +37,8 @@ def test_run_converges_and_writes_the_run_directory(paper_run):
     if STRICT:
         assert form["steady_state_max_abs_error_m"] < 0.05 and stalls["excluded_fraction"] < 0.5
     ang = report["formation"]["angular_velocity_rad_s"]
-    # constant mu_omega under scaling spins at w / (1 + s(t)) (NOTES.md item 7): compare means
+    # constant mu_omega under scaling spins at w / (1 + s(t)) (docs/paper-notes.md item 7):
+    # compare means
     assert ang["measured"] == pytest.approx(ang["expected_mean"], rel=0.02)
     assert "converged" in paper_run.stdout
 

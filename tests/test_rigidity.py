@@ -1,4 +1,4 @@
-"""Rigidity checks of the desired shape (NOTES.md item 8)."""
+"""Rigidity checks of the desired shape (docs/paper-notes.md item 8)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""`swarm sim`: the paper's numbers (NOTES.md items 2, 3, 7 and the discrete-time table)."""
+"""`swarm sim`: the paper's numbers (docs/paper-notes.md items 2, 3, 7 and the sampled-loop
+table)."""
 
 from __future__ import annotations
 
@@ -46,7 +47,7 @@ def test_continuous_time_converges(paper_continuous):
     e = np.abs(paper_continuous.errors_m())
     assert e[0].max() > 1.0  # it really starts perturbed
     assert paper_continuous.steady_state_max_abs_error_m() < 1e-6
-    assert e[paper_continuous.times_s >= 10.0].max() < 1e-8  # NOTES.md item 2
+    assert e[paper_continuous.times_s >= 10.0].max() < 1e-8  # docs/paper-notes.md item 2
 
 
 def test_angular_velocity_is_w_over_scale(paper_continuous):
@@ -55,7 +56,7 @@ def test_angular_velocity_is_w_over_scale(paper_continuous):
     measured = angular_velocity_2d(r)[steady]
     expected = W_PAPER_RAD_S / np.asarray(
         scale_of_t(r.scenario.scaling, r.times_s[steady])
-    )  # NOTES.md 7
+    )  # docs/paper-notes.md item 7
     assert np.max(np.abs(measured / expected - 1.0)) < 0.005
     assert measured.mean() > 0  # from axis 1 toward axis 2
 
@@ -83,13 +84,13 @@ def test_compensated_rotation_keeps_w(paper):
 
 
 def test_sampled_numbers_of_the_notes(paper):
-    # NOTES.md evaluates the law at the tick (hold_lead 0).
+    # docs/paper-notes.md evaluates the law at the tick (hold_lead 0).
     fresh = simulate(paper, "sampled", hold_lead=0.0)
     stale = simulate(paper, "sampled", measurement_age_s=0.02)
     fresh_e = fresh.steady_state_max_abs_error_m(10.0)
     stale_e = stale.steady_state_max_abs_error_m(10.0)
-    assert 0.006 < fresh_e < 0.012  # NOTES.md: 0.009 m
-    assert 0.15 < stale_e < 0.21  # NOTES.md: 0.18 m
+    assert 0.006 < fresh_e < 0.012  # docs/paper-notes.md: 0.009 m
+    assert 0.15 < stale_e < 0.21  # docs/paper-notes.md: 0.18 m
     # the zero-order hold: the command is constant between 50 Hz ticks
     assert np.allclose(np.diff(fresh.positions_m[:3], axis=0)[0], fresh.velocities_m_s[0] * 0.02)
 

@@ -9,7 +9,8 @@ Frames and conventions
   vector of edge k = (tail, head) is z_k = p_tail - p_head, taken in NED with
   geo.geodetic_difference_ned (exactly antisymmetric, so both ends measure opposite vectors).
 - Each state is first extrapolated to the control instant with its own stamped NED velocity
-  (NOTES.md: at several m/s one 20 ms tick of measurement age costs 0.18 m of formation error),
+  (docs/paper-notes.md: at several m/s one 20 ms tick of measurement age costs 0.18 m of
+  formation error),
   plus config.hold_lead_s: the law (states, d(t), mu(t)) is evaluated at the middle of the
   zero-order hold the vehicle flies until the next tick (scenario agents.hold_lead = 0.5 of a
   period by default), which takes the hold error from first to second order.

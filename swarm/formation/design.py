@@ -1,15 +1,16 @@
 """Motion-parameter design: mu / mu_tilde per edge for a wanted translation, rotation and scaling.
 
 At the desired shape (e = 0) the law gives u = T(zhat*) [mu; mu_tilde] (paper eq. T, with S1 the
-tail and S2 the head indicator, NOTES.md item 1). A design is three parameter pairs, one per
-motion component; the agents add them as mu(t) = mu_v + f(t) mu_omega + s'(t) mu_s (law.mu_at).
+tail and S2 the head indicator, docs/paper-notes.md item 1). A design is three parameter pairs,
+one per motion component; the agents add them as mu(t) = mu_v + f(t) mu_omega + s'(t) mu_s
+(law.mu_at).
 
 Two methods that produce the same velocities (and, being minimum-norm, the same parameters):
 - "kernel": the paper's spaces U, W, S from kernels of T-products with ker T projected out
-  (NOTES.md items 1, 5). Dense linear algebra, O((mn)^3): up to a few hundred agents.
-- "per_agent": T is block-diagonal by agent (NOTES.md item 6), so the minimum-norm solution of
-  T x = u* is, for each agent i, x_i = M_i^T (M_i M_i^T)^-1 u_i* with M_i the m x deg(i) matrix of
-  its unit vectors. One m x m solve per agent, O(n).
+  (docs/paper-notes.md items 1, 5). Dense linear algebra, O((mn)^3): up to a few hundred agents.
+- "per_agent": T is block-diagonal by agent (docs/paper-notes.md item 6), so the minimum-norm
+  solution of T x = u* is, for each agent i, x_i = M_i^T (M_i M_i^T)^-1 u_i* with M_i the
+  m x deg(i) matrix of its unit vectors. One m x m solve per agent, O(n).
 
 The wanted agent velocities are those of a rigid motion of the body frame O_b (at the centroid
 of the desired shape, axes of the scenario): u_i* = v + w x r_i + s' r_i, r_i = p_i* - centroid.

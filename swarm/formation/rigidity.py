@@ -1,4 +1,5 @@
-"""Rigidity of the desired shape: distance, bearing, and per-agent degeneracy (NOTES.md item 8).
+"""Rigidity of the desired shape: distance, bearing, and per-agent degeneracy
+(docs/paper-notes.md item 8).
 
 - Infinitesimal (distance) rigidity: rank R(z) = mn - m(m+1)/2, R(z) = D_z^T B^T (paper, sec. II).
 - Minimal rigidity: additionally |E| = 2n - 3 (2D) / 3n - 6 (3D).

@@ -1,7 +1,7 @@
 """Scaling signals s(t): d_k(t) = (1 + s(t)) d_k*, mu_s(t) = s'(t) * sigma.
 
 Pure functions of time (seconds since the mission's t0). `validate` refuses any signal with
-1 + s(t) <= 0 on the run's horizon (NOTES.md item 8).
+1 + s(t) <= 0 on the run's horizon (docs/paper-notes.md item 8).
 """
 
 from __future__ import annotations
@@ -68,7 +68,8 @@ def scale_of_t(spec: ScalingSpec, t: float | np.ndarray) -> float | np.ndarray:
 
 
 def rotation_factor(spec: ScalingSpec, t: float, compensated: bool) -> float:
-    """Multiplier of mu_omega: (1 + s(t)) keeps the angular velocity constant (NOTES.md 7)."""
+    """Multiplier of mu_omega: (1 + s(t)) keeps the angular velocity constant
+    (docs/paper-notes.md item 7)."""
     return float(scale_of_t(spec, t)) if compensated else 1.0
 
 

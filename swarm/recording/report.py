@@ -240,7 +240,8 @@ def _formation(run: RunData, geo: Geometry, settle_tol_m: float | None) -> dict[
         if span > 0:
             vec = np.sum(steps[step_in], axis=0) / span
             measured = float(np.linalg.norm(vec))
-    # Constant mu_omega makes the rate w / (1 + s(t)) (docs/paper-notes.md item 7) unless compensated.
+    # Constant mu_omega makes the rate w / (1 + s(t)) (docs/paper-notes.md item 7) unless
+    # compensated.
     mid_scale = (geo.scale[1:] + geo.scale[:-1]) / 2.0
     if span > 0:
         factor = 1.0 if design.scale_compensated_rotation else 1.0 / mid_scale[step_in]
