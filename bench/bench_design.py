@@ -63,14 +63,16 @@ def time_simulation(n_agents: int, mode: str, seconds: float) -> dict:
                 scaling={"kind": "sine", "amplitude": 0.1, "omega": 0.5}, perturbation_m=1.0,
             )
         )
+    started = time.perf_counter()
     result = simulate(scenario, mode, duration_s=seconds)  # type: ignore[arg-type]
+    wall_s = time.perf_counter() - started
     simulated = float(result.times_s[-1])
     return {
         "agents": n_agents,
         "mode": mode,
         "simulated_s": simulated,
-        "wall_s": result.wall_s,
-        "sim_s_per_wall_s": simulated / result.wall_s,
+        "wall_s": wall_s,
+        "sim_s_per_wall_s": simulated / wall_s,
         "steady_state_max_abs_error_m": result.steady_state_max_abs_error_m(),
     }
 

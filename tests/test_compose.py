@@ -14,9 +14,9 @@ from conftest import REPO
 from agent_proc.__main__ import build_parser as agent_parser
 from ground_station.__main__ import build_parser as ground_parser
 from sitl_plant.__main__ import build_parser as plant_parser
+from swarm.commands.record import build_parser as recorder_parser
+from swarm.commands.router import build_parser as router_parser
 from swarm.formation.scenario import load_scenario
-from swarm.net.transport import router_parser
-from swarm.recording.recorder import build_parser as recorder_parser
 
 COMPOSE = yaml.safe_load((REPO / "docker-compose.yml").read_text())
 SERVICES = COMPOSE["services"]

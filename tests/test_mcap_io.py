@@ -9,6 +9,7 @@ import pytest
 from conftest import wait_for
 from mcap.reader import make_reader
 
+from swarm.commands.recover import main as recover_main
 from swarm.errors import RecordingError
 from swarm.messages import (
     AgentConfig,
@@ -36,7 +37,6 @@ from swarm.recording.mcap_io import (
     summarize,
     topic_matches,
 )
-from swarm.recording.recover import main as recover_main
 from swarm.recording.recover import recover
 
 

@@ -9,10 +9,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from swarm.commands.sim import main
 from swarm.formation.design import fit_rigid_motion
 from swarm.formation.scaling import ds_of_t, scale_of_t
 from swarm.formation.scenario import bundled, load_scenario
-from swarm.formation.sim import SimResult, main, simulate
+from swarm.formation.sim import SimResult, simulate
 from swarm.messages import DesignRecord, TruthFrame, decode
 
 W_PAPER_RAD_S = 1 / 7.5

@@ -15,14 +15,14 @@ __all__ = ["main", "SUBCOMMANDS"]
 SUBCOMMANDS: dict[str, tuple[str, str, str]] = {
     "demo": ("swarm.commands.run", "main_demo", "the paper's scenario, multi-process, embedded Zenoh"),
     "run": ("swarm.commands.run", "main", "plant + n agents + ground station + recorder"),
-    "sim": ("swarm.formation.sim", "main", "one-process vectorized simulation, same law, same outputs"),
+    "sim": ("swarm.commands.sim", "main", "one-process vectorized simulation, same law, same outputs"),
     "design": ("swarm.commands.design", "main", "validate a scenario and print the design"),
-    "record": ("swarm.recording.recorder", "main", "record swarm/<fleet>/** to MCAP"),
-    "replay": ("swarm.recording.replay", "main", "republish an MCAP onto Zenoh (or --verify it)"),
+    "record": ("swarm.commands.record", "main", "record swarm/<fleet>/** to MCAP"),
+    "replay": ("swarm.commands.replay", "main", "republish an MCAP onto Zenoh (or --verify it)"),
     "report": ("swarm.commands.report", "main", "metrics of a run (report.json)"),
     "plot": ("swarm.commands.plot", "main", "the paper's figure for a run"),
-    "recover": ("swarm.recording.recover", "main", "rewrite a truncated MCAP into a valid one"),
-    "router": ("swarm.net.transport", "router_main", "a Zenoh router for multi-host runs"),
+    "recover": ("swarm.commands.recover", "main", "rewrite a truncated MCAP into a valid one"),
+    "router": ("swarm.commands.router", "main", "a Zenoh router for multi-host runs"),
     "bench": ("bench.cli", "main", "benchmarks (results under bench/results/)"),
 }
 

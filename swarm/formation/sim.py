@@ -1,4 +1,4 @@
-"""`swarm sim`: one-process vectorized simulation with the same law, and the same run directory.
+"""One-process vectorized simulation of a scenario with the same law as the agents.
 
 Agents are single integrators, p_i' = u_i, with u from law.formation_velocities (the law is
 frame-covariant, so simulating in the scenario frame equals every agent working in its own
@@ -7,41 +7,27 @@ body frame). Two modes:
 - sampled: what a real fleet does: each control tick (rate_hz) computes u from measurements
   `measurement_age_s` old and holds it (zero-order hold) while the plant integrates at
   250 Hz (an integer number of plant steps per tick). d(t) and mu(t) use the tick's time.
-Truth is sampled at 50 Hz into run.mcap on swarm/<fleet>/plant/truth (TruthFrame, world NED;
-2D at -altitude_m), with the design on swarm/<fleet>/ground/design, then report.json and
-formation.png are built from the MCAP like for a distributed run.
+Pure: no clock, no I/O. `swarm sim` (swarm/commands/sim.py) times the call and writes the
+run directory (run.mcap, report.json, formation.png) like for a distributed run.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
-import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Literal
 
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from swarm.clock import NS_PER_S, Clock, WallClock
 from swarm.errors import SwarmError
 from swarm.formation import law
 from swarm.formation.design import Design, design_formation
 from swarm.formation.scaling import scale_of_t
-from swarm.formation.scenario import (
-    Scenario,
-    load_scenario,
-    to_world_ned_m,
-    velocity_to_world_ned_m_s,
-)
-from swarm.messages import TruthFrame, TruthVehicle
-from swarm.net import keys
+from swarm.formation.scenario import Scenario
 
-__all__ = ["Mode", "SimResult", "simulate", "write_run", "main", "TRUTH_HZ", "PLANT_HZ"]
+__all__ = ["Mode", "SimResult", "simulate", "TRUTH_HZ", "PLANT_HZ"]
 
 Mode = Literal["continuous", "sampled"]
 TRUTH_HZ = 50.0
@@ -60,7 +46,6 @@ class SimResult:
     times_s: np.ndarray
     positions_m: np.ndarray
     velocities_m_s: np.ndarray
-    wall_s: float
 
     def desired_distances_m(self) -> np.ndarray:
         """d_k(t) = (1 + s(t)) d_k*, (T, E)."""
@@ -119,7 +104,6 @@ def simulate(
     u_of = _controller(scenario, design)
     n, m = scenario.positions_m.shape
     times = np.arange(int(np.floor(duration_s * sample_hz + 1e-9)) + 1) / sample_hz
-    started = time.perf_counter()
     if mode == "continuous":
         if measurement_age_s:
             raise SwarmError("--measurement-age needs --mode sampled")
@@ -147,9 +131,7 @@ def simulate(
         )
     else:
         raise SwarmError(f"unknown mode {mode!r} (continuous or sampled)")
-    return SimResult(
-        scenario, design, mode, times, positions, velocities, time.perf_counter() - started
-    )
+    return SimResult(scenario, design, mode, times, positions, velocities)
 
 
 def _sampled(
@@ -206,132 +188,3 @@ def _look_back(history: deque[np.ndarray], lag_steps: float, step: int) -> np.nd
     older = history[-2 - whole]
     return newer + frac * (older - newer)
 
-
-# --- the run directory ----------------------------------------------------------------------
-
-
-def _truth_frames(result: SimResult, t0_ns: int):
-    scenario = result.scenario
-    ned = to_world_ned_m(result.positions_m, scenario.altitude_m)
-    vel = velocity_to_world_ned_m_s(result.velocities_m_s)
-    yaw = scenario.headings_rad
-    for k, t_s in enumerate(result.times_s):
-        stamp_ns = t0_ns + int(round(t_s * NS_PER_S))
-        vehicles = [
-            TruthVehicle(
-                id=i + 1,
-                position=ned[k, i].tolist(),
-                velocity=vel[k, i].tolist(),
-                yaw=float(yaw[i]),
-            )
-            for i in range(scenario.n_agents)
-        ]
-        yield stamp_ns, TruthFrame(stamp_ns=stamp_ns, t=float(t_s), vehicles=vehicles)
-
-
-def write_run(
-    result: SimResult, out_dir: Path, *, fleet: str = "sim", clock: Clock | None = None
-) -> dict:
-    """run.mcap, report.json, formation.png (and logs/sim.log) of a simulation; returns the report."""
-    from swarm.formation.plan import make_design_record
-    from swarm.recording.mcap_io import RunWriter
-    from swarm.recording.plot import plot_run
-    from swarm.recording.report import build_report
-
-    clock = clock or WallClock()
-    out_dir = Path(out_dir)
-    (out_dir / "logs").mkdir(parents=True, exist_ok=True)
-    mcap_path = out_dir / "run.mcap"
-    t0_ns = clock.now_ns()
-    scenario = result.scenario
-    record = make_design_record(scenario, result.design, fleet, stamp_ns=t0_ns)
-    with RunWriter(mcap_path) as writer:
-        writer.metadata(
-            "scenario",
-            {"toml": scenario.source_toml, "path": str(scenario.path or "")},
-        )
-        writer.metadata(
-            "sim",
-            {
-                "mode": result.mode,
-                "design_method": result.design.method,
-                "duration_s": repr(float(result.times_s[-1])),
-                "t0_ns": str(t0_ns),
-            },
-        )
-        writer.write(keys.ground_design(fleet), record, t0_ns)
-        for stamp_ns, frame in _truth_frames(result, t0_ns):
-            writer.write(keys.plant_truth(fleet), frame, stamp_ns)
-    report = build_report(mcap_path, scenario)
-    (out_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")
-    plot_run(mcap_path, out_dir / "formation.png")
-    (out_dir / "logs" / "sim.log").write_text(
-        f"scenario {scenario.name} ({scenario.path}), mode {result.mode}, {scenario.n_agents} agents,"
-        f" {result.times_s[-1]:g} s simulated in {result.wall_s:.3f} s wall,"
-        f" steady-state max |e| {result.steady_state_max_abs_error_m():.3g} m\n"
-    )
-    return report
-
-
-def main(argv: list[str]) -> int:
-    """`swarm sim SCENARIO [--out DIR] [--duration S] [--mode continuous|sampled] [--rate HZ]
-    [--measurement-age S] [--hold-lead F]`"""
-    parser = argparse.ArgumentParser(
-        prog="swarm sim", description="One-process vectorized simulation."
-    )
-    parser.add_argument("scenario", type=Path, help="scenario TOML file")
-    parser.add_argument(
-        "--out", type=Path, default=None, help="run directory (default runs/<name>-sim-<time>)"
-    )
-    parser.add_argument(
-        "--duration", type=float, default=None, help="seconds (default: the scenario's)"
-    )
-    parser.add_argument("--mode", choices=("continuous", "sampled"), default="continuous")
-    parser.add_argument(
-        "--rate",
-        type=float,
-        default=None,
-        help="control rate, Hz (sampled; default agents.rate_hz)",
-    )
-    parser.add_argument(
-        "--measurement-age", type=float, default=0.0, help="age of measurements, s (sampled)"
-    )
-    parser.add_argument(
-        "--hold-lead",
-        type=float,
-        default=None,
-        help="fraction of the period the law is evaluated ahead (sampled; default agents.hold_lead)",
-    )
-    parser.add_argument(
-        "--method", choices=("per_agent", "kernel"), default="per_agent", help="design method"
-    )
-    parser.add_argument("--fleet", default="sim", help="fleet name in the MCAP keys")
-    args = parser.parse_args(argv)
-    try:
-        scenario = load_scenario(args.scenario)
-        design = design_formation(scenario, method=args.method)
-        result = simulate(
-            scenario,
-            args.mode,
-            duration_s=args.duration,
-            rate_hz=args.rate,
-            measurement_age_s=args.measurement_age,
-            hold_lead=args.hold_lead,
-            design=design,
-        )
-        out = args.out or Path("runs") / f"{scenario.name}-sim-{time.strftime('%Y%m%d-%H%M%S')}"
-        report = write_run(result, out, fleet=keys.validate_fleet(args.fleet))
-    except SwarmError as exc:
-        print(f"swarm sim: {exc}", file=sys.stderr)
-        return 2
-    formation = report.get("formation", {})
-    print(
-        f"swarm sim: {scenario.name}, {scenario.n_agents} agents, {args.mode}, {result.times_s[-1]:g} s"
-        f" in {result.wall_s:.2f} s wall; steady-state max |e| {result.steady_state_max_abs_error_m():.3g} m;"
-        f" angular velocity {formation.get('angular_velocity_rad_s', {}).get('measured')} rad/s -> {out}"
-    )
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main(sys.argv[1:]))

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import threading
 import time
 from collections import deque
@@ -59,8 +58,6 @@ __all__ = [
     "CommandListener",
     "declare_alive",
     "LivelinessWatcher",
-    "router_main",
-    "router_parser",
     "AGENT_LEASE_MS",
     "MAX_FUTURE_STAMP_NS",
 ]
@@ -574,33 +571,3 @@ class LivelinessWatcher:
     def close(self) -> None:
         self._sub.undeclare()
 
-
-def router_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="swarm router", description=router_main.__doc__)
-    parser.add_argument(
-        "--listen", action="append", default=None, help="endpoint (default tcp/0.0.0.0:7447)"
-    )
-    parser.add_argument("--zenoh-config", metavar="FILE", default=os.environ.get("ZENOH_CONFIG"))
-    parser.add_argument("--no-scouting", action="store_true")
-    return parser
-
-
-def router_main(argv: list[str]) -> int:
-    """`swarm router`: a Zenoh router (a Python session in router mode) for multi-host runs."""
-    args = router_parser().parse_args(argv)
-    # A config file keeps its own endpoints unless --listen is given.
-    default_listen = [] if args.zenoh_config else ["tcp/0.0.0.0:7447"]
-    opts = ZenohOptions(
-        mode="router",
-        listen=tuple(args.listen or default_listen),
-        config_file=args.zenoh_config,
-        scouting=not args.no_scouting,
-    )
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    with open_session(opts) as session:
-        where = ", ".join(opts.listen) or f"the endpoints of {opts.config_file}"
-        print(f"swarm router {session.zid()} listening on {where}", flush=True)
-        stop.wait()
-    return 0

@@ -1,4 +1,4 @@
-"""`swarm record`: everything on swarm/<fleet>/** into an MCAP file.
+"""Recording everything on swarm/<fleet>/** into an MCAP file (`swarm record` is its front-end).
 
 The Zenoh callback only stamps the receive time and enqueues (an unbounded SimpleQueue: put
 never blocks, so the session is never stalled and nothing is dropped here); one writer thread
@@ -22,13 +22,10 @@ recorder writes run.1.mcap, run.2.mcap, ...
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import queue
-import signal
 import socket
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -41,7 +38,7 @@ import zenoh
 from swarm.errors import RecordingError, WireError
 from swarm.messages import DesignRecord, TruthFrame, decode
 from swarm.net import keys
-from swarm.net.transport import ZenohOptions, add_zenoh_args, declare_alive, open_session
+from swarm.net.transport import declare_alive
 from swarm.recording.foxglove import VizBuilder
 from swarm.recording.mcap_io import (
     SCENARIO_METADATA,
@@ -51,7 +48,7 @@ from swarm.recording.mcap_io import (
     message_type_for_key,
 )
 
-__all__ = ["Recorder", "RecorderSummary", "next_free_path", "main", "SUMMARY_METADATA"]
+__all__ = ["Recorder", "RecorderSummary", "next_free_path", "SUMMARY_METADATA"]
 
 SUMMARY_METADATA = "recorder_summary"
 _STOP = object()
@@ -371,69 +368,3 @@ class Recorder:
         for viz_key, viz_payload in extras:
             writer.write(viz_key, viz_payload, recv_ns, truth.stamp_ns)
 
-
-def build_parser() -> argparse.ArgumentParser:
-    """`swarm record --fleet F --out FILE [--scenario TOML] [zenoh args]`."""
-    parser = argparse.ArgumentParser(prog="swarm record", description=__doc__.split("\n")[0])
-    parser.add_argument("--fleet", required=True)
-    parser.add_argument("--out", required=True, type=Path, help="MCAP file (never overwritten)")
-    parser.add_argument("--scenario", type=Path, help="scenario TOML to store as metadata")
-    parser.add_argument(
-        "--viz-rate", type=float, default=10.0, help="Foxglove extras per second (0: none)"
-    )
-    parser.add_argument("--chunk-flush", type=float, default=1.0, help="max seconds per chunk")
-    parser.add_argument("--duration", type=float, help="stop after this many seconds")
-    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
-    parser.add_argument(
-        "--handler",
-        choices=("fifo", "callback"),
-        default="callback",
-        help="a Python callback that only enqueues (default), or Zenoh's FIFO + a receive thread",
-    )
-    add_zenoh_args(parser)
-    return parser
-
-
-def main(argv: list[str]) -> int:
-    """`swarm record --fleet F --out FILE [--scenario TOML] [zenoh args]`."""
-    args = build_parser().parse_args(argv)
-    keys.validate_fleet(args.fleet)
-    toml_text = None
-    if args.scenario is not None:
-        try:
-            toml_text = args.scenario.read_text()
-        except OSError as exc:
-            raise RecordingError(f"--scenario {args.scenario}: {exc}") from None
-
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    opts = ZenohOptions.from_args(args)
-    with open_session(opts) as session:
-        recorder = Recorder(
-            session,
-            args.fleet,
-            args.out,
-            scenario_toml=toml_text,
-            scenario_path=str(args.scenario) if args.scenario else None,
-            viz_rate_hz=args.viz_rate,
-            chunk_flush_s=args.chunk_flush,
-            handler=args.handler,
-        )
-        path = recorder.start()
-        print(f"recording {keys.fleet_all(args.fleet)} -> {path}", flush=True)
-        deadline = None if args.duration is None else time.monotonic() + args.duration
-        while not stop.is_set() and not recorder.failed.is_set():
-            left = 0.2 if deadline is None else min(0.2, deadline - time.monotonic())
-            if left <= 0:
-                break
-            stop.wait(left)
-        summary = recorder.stop()
-    if args.json:
-        print(json.dumps(summary.to_dict(), indent=2), flush=True)
-    else:
-        print(summary.text(), flush=True)
-    if summary.error:
-        print(f"swarm record: {summary.error}", file=sys.stderr)
-        return 1
-    return 0

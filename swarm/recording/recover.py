@@ -1,4 +1,4 @@
-"""`swarm recover FILE [-o OUT]`: a truncated MCAP (killed writer) rewritten as a valid one.
+"""A truncated MCAP (killed writer) rewritten as a valid one; `swarm recover` is its CLI.
 
 A writer killed before finish() leaves no summary, so the seeking reader refuses the file.
 Reading it front to back yields every completed chunk (and metadata record) until the first
@@ -9,7 +9,6 @@ closes a chunk at least every second, so that is about a second).
 
 from __future__ import annotations
 
-import argparse
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,7 +19,7 @@ from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 from swarm.errors import RecordingError
 from swarm.recording.mcap_io import ReadState, raw_records
 
-__all__ = ["RecoverResult", "recover", "default_output", "main"]
+__all__ = ["RecoverResult", "recover", "default_output"]
 
 
 @dataclass
@@ -144,13 +143,3 @@ def _rewrite(src: Path, target: Path) -> RecoverResult:
         reason=state.error,
     )
 
-
-def main(argv: list[str]) -> int:
-    """`swarm recover FILE [-o OUT]`"""
-    parser = argparse.ArgumentParser(prog="swarm recover", description=__doc__.split("\n")[0])
-    parser.add_argument("file", type=Path)
-    parser.add_argument("-o", "--out", type=Path, help="default: <stem>.recovered.mcap")
-    args = parser.parse_args(argv)
-    result = recover(args.file, args.out)
-    print(result.text(), flush=True)
-    return 0

@@ -1,4 +1,4 @@
-"""`swarm replay FILE`: a recorded run back onto Zenoh, or (`--verify`) re-simulated offline.
+"""A recorded run back onto Zenoh, or (verify) re-simulated offline; `swarm replay` is its CLI.
 
 Replay republishes the recorded payloads, unchanged, in recording order at their original
 timing (log time, divided by --speed), so the live monitor or any subscriber sees the run again.
@@ -17,7 +17,6 @@ from the recorded command and exits non-zero on a mismatch or on missing inputs 
 
 from __future__ import annotations
 
-import argparse
 import sys
 import threading
 import time
@@ -57,7 +56,6 @@ __all__ = [
     "AgentVerdict",
     "VerifyResult",
     "verify",
-    "main",
     "VIZ_PATTERN",
 ]
 
@@ -417,59 +415,3 @@ def verify(
                 verdict.note_missing(what)
     return result
 
-
-def main(argv: list[str]) -> int:
-    """`swarm replay FILE [--speed X] [--topics ...] [--fleet NEW] [--verify]`"""
-    from swarm.net.transport import ZenohOptions, add_zenoh_args, open_session
-
-    parser = argparse.ArgumentParser(prog="swarm replay", description=__doc__.split("\n")[0])
-    parser.add_argument("file", type=Path)
-    parser.add_argument("--speed", type=float, default=1.0, help="time scale (10 = 10x faster)")
-    parser.add_argument(
-        "--topics", nargs="+", metavar="KEYEXPR", help="only these topics ('*', '**' allowed)"
-    )
-    parser.add_argument("--fleet", help="republish under this fleet name")
-    parser.add_argument("--include-viz", action="store_true", help="also the viz/ channels")
-    parser.add_argument(
-        "--wait", type=float, default=3.0, help="seconds to wait for a subscriber first"
-    )
-    parser.add_argument("--verify", action="store_true", help="re-simulate the control ticks")
-    parser.add_argument("--tolerance", type=float, default=1e-9, help="--verify: m/s")
-    parser.add_argument(
-        "--max-missing",
-        type=float,
-        default=0.0,
-        metavar="RATIO",
-        help="--verify: accept this fraction of ticks whose inputs were not recorded",
-    )
-    add_zenoh_args(parser)
-    args = parser.parse_args(argv)
-    if not args.file.exists():
-        raise RecordingError(f"{args.file}: no such file")
-    if args.verify:
-        result = verify(args.file, args.tolerance, max_missing_ratio=args.max_missing)
-        print(result.text(), flush=True)
-        return 0 if result.ok else 1
-    stop = threading.Event()
-    import signal
-
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    with open_session(ZenohOptions.from_args(args)) as session:
-        res = replay(
-            session,
-            args.file,
-            speed=args.speed,
-            topics=args.topics,
-            fleet=args.fleet,
-            include_viz=args.include_viz,
-            wait_s=args.wait,
-            stop=stop,
-        )
-    print(
-        f"replayed {res.published} messages on {res.topics} topics: {res.span_s:.2f} s of"
-        f" recording in {res.wall_s:.2f} s (max lag {res.max_lag_s * 1e3:.1f} ms"
-        f"{'' if res.matched else ', no subscriber matched'})",
-        flush=True,
-    )
-    return 0
