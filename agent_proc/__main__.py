@@ -18,7 +18,8 @@ import signal
 import sys
 import threading
 
-from agent_proc.agent import AgentOptions, run_agent
+from agent_proc.agent import AgentOptions
+from agent_proc.process import run
 from swarm.errors import SwarmError
 from swarm.mavlink.link import (
     DEFAULT_AGENT_PORT_BASE,
@@ -106,6 +107,7 @@ def options_from_args(args: argparse.Namespace) -> AgentOptions:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Entry point of `swarm-agent`: parse, set up logging and signals, run(options)."""
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(
         level=args.log_level,
@@ -123,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     try:
         opts = options_from_args(args)
-        return run_agent(opts, stop=stop)
+        return run(opts, stop=stop)
     except SwarmError as exc:
         logging.getLogger("agent").error("%s", exc)
         return 1

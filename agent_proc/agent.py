@@ -5,10 +5,8 @@ MAVLink reader keeps the latest vehicle state; Zenoh callbacks only queue (comma
 validated configuration) or count (liveliness). Nothing a tick needs can block on the network
 except the short vehicle commands (arm, mode), which happen outside the running control loop.
 
-Own state: published as soon as the vehicle reports it (from the MAVLink reader thread), so a
-neighbour's copy is at most one telemetry period old and already carries the velocity of this
-agent's latest command; a tick that finds no new state since the previous tick publishes the
-latest one again, so there is at least one state per tick. The state is what neighbours fly
+Own state: published as soon as the vehicle reports it, and at least once per tick
+(agent_proc.exchange, which also holds the neighbours' caches). The state is what neighbours fly
 the formation law on, so it is published only while this agent controls its vehicle: never in
 "error", nor while it recovers from one, nor while "running" with a vehicle that does not say
 OFFBOARD (or whose heartbeat is lost). Its neighbours then find its last state stale
@@ -28,13 +26,13 @@ Per tick, in this order (the command goes out as early as possible):
 
 from __future__ import annotations
 
+import contextlib
 import logging
-import math
 import threading
-import time
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from agent_proc.exchange import StateExchange
 from agent_proc.lifecycle import OFFBOARD_PHASES, Phase, refusal
 from swarm.clock import NS_PER_S, Clock, WallClock
 from swarm.errors import SwarmError, VehicleError, WireError
@@ -52,7 +50,7 @@ from swarm.messages import (
 )
 from swarm.net import keys, transport
 
-__all__ = ["AgentOptions", "Agent", "run_agent", "OnExit"]
+__all__ = ["AgentOptions", "Agent", "OnExit"]
 
 _log = logging.getLogger("agent")
 
@@ -70,7 +68,8 @@ HEARTBEAT_FRESH_S = 1.5  # heartbeats come at 1 Hz: younger than this = the link
 
 @dataclass(frozen=True)
 class AgentOptions:
-    """Everything an agent process needs (built from the command line by __main__)."""
+    """Everything an agent process needs (built from the command line by __main__; the
+    process body is agent_proc.process.run)."""
 
     fleet: str
     agent_id: int
@@ -86,7 +85,11 @@ class AgentOptions:
 
 
 class Agent:
-    """The lifecycle and the loop. Construct with an open session and an open vehicle link."""
+    """The lifecycle and the loop. Construct with an open session and an open vehicle link.
+
+    Use as a context manager (or call shutdown()): leaving it leaves the vehicle as on_exit
+    says and releases the agent's Zenoh endpoints.
+    """
 
     def __init__(
         self,
@@ -113,11 +116,6 @@ class Agent:
         self.last_error = ""
         self._config_lock = threading.Lock()
         self._pending_config: AgentConfig | None = None
-        self._caches: dict[int, transport.LatestCache] = {}
-        self._state_seq = 0
-        self._own_lock = threading.Lock()
-        self._own: AgentState | None = None
-        self._own_published = False  # since the last tick
         self._report_seq = 0
         self._phase_since_ns = 0
         self._offboard_since_ns: int | None = None
@@ -134,15 +132,34 @@ class Agent:
         self._recover_tried_ns: int | None = None
 
         f, me = self.fleet, self.me
-        self.state_pub = transport.StatePublisher(session, keys.agent_state(f, me))
-        self.control_pub = transport.StatePublisher(session, keys.agent_control(f, me))
-        self.status_pub = transport.ReliablePublisher(session, keys.agent_status(f, me))
-        self.config_pub = transport.ReliablePublisher(session, keys.agent_config_active(f, me))
-        self.commands = transport.CommandListener(session, f, me, self.counter)
-        self.liveliness = transport.LivelinessWatcher(session, f, "agent")
-        self.token = transport.declare_alive(session, f, "agent", me)
-        self.queryable = transport.serve_config(session, f, me, self._on_config)
+        # Everything declared on the session, released in reverse order by shutdown().
+        with contextlib.ExitStack() as endpoints:
+            keep = endpoints.enter_context
+            self.states = keep(
+                StateExchange(
+                    session, f, me, self.counter, may_publish=self.controls_vehicle,
+                    faults=opts.faults,
+                )
+            )
+            self.state_pub = self.states.publisher
+            self.control_pub = keep(transport.StatePublisher(session, keys.agent_control(f, me)))
+            self.status_pub = keep(transport.ReliablePublisher(session, keys.agent_status(f, me)))
+            self.config_pub = keep(
+                transport.ReliablePublisher(session, keys.agent_config_active(f, me))
+            )
+            self.commands = keep(transport.CommandListener(session, f, me, self.counter))
+            self.liveliness = keep(transport.LivelinessWatcher(session, f, "agent"))
+            self.token = keep(transport.declare_alive(session, f, "agent", me))
+            self.queryable = keep(transport.serve_config(session, f, me, self._on_config))
+            # Constructed: keep them open past this block (a failure above releases them).
+            self._endpoints = endpoints.pop_all()
         link.on_state = self._on_vehicle_state
+
+    def __enter__(self) -> Agent:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.shutdown()
 
     # --- configuration (called in a Zenoh callback: validate, store, answer; never block) -----
 
@@ -166,15 +183,7 @@ class Agent:
         if cfg is None:
             return
         self.config = cfg
-        wanted = set(control.neighbours_of(cfg))
-        for nid in list(self._caches):
-            if nid not in wanted:
-                self._caches.pop(nid).close()
-        for nid in wanted - set(self._caches):
-            self._caches[nid] = transport.LatestCache(
-                self.session, keys.agent_state(self.fleet, nid), AgentState, self.counter,
-                faults=self.opts.faults,
-            )
+        self.states.follow(control.neighbours_of(cfg))
         self.config_pub.put(cfg)
         _log.info(
             "configuration %s accepted: %dD, edges %s, rate %g Hz",
@@ -213,54 +222,9 @@ class Agent:
             return True
         return self.link.in_offboard and self.link.heartbeat_age_s() <= LINK_LOST_S
 
-    def _publish_own(self, vs: VehicleState) -> AgentState:
-        """Stamp and number the vehicle's state; publish it if controls_vehicle() (reader
-        thread or tick)."""
-        local = list(vs.position_local_ned_m)
-        if not all(math.isfinite(x) for x in local):
-            local = []
-        with self._own_lock:
-            self._state_seq += 1
-            own = AgentState(
-                agent_id=self.me,
-                seq=self._state_seq,
-                stamp_ns=vs.stamp_ns,
-                lat_deg=vs.lat_deg,
-                lon_deg=vs.lon_deg,
-                alt_m=vs.alt_m,
-                velocity_ned_m_s=list(vs.velocity_ned_m_s),
-                yaw_rad=vs.yaw_rad,
-                position_local_ned_m=local,
-            )
-            if self.controls_vehicle():
-                self.state_pub.put(own)
-            self._own = own
-            self._own_published = True
-        return own
-
     def _on_vehicle_state(self, vs: VehicleState) -> None:
         if not self.stop.is_set():
-            self._publish_own(vs)
-
-    def _tick_own_state(self) -> AgentState | None:
-        with self._own_lock:
-            own, fresh = self._own, self._own_published
-            self._own_published = False
-        if not fresh:
-            vs = self.link.state()
-            if vs is not None:
-                own = self._publish_own(vs)
-                with self._own_lock:
-                    self._own_published = False
-        return own
-
-    def _neighbour_states(self) -> dict[int, AgentState]:
-        states: dict[int, AgentState] = {}
-        for nid, cache in self._caches.items():
-            latest = cache.poll().get(nid)
-            if latest is not None:
-                states[nid] = latest[0]
-        return states
+            self.states.publish_own(vs)
 
     # --- the loop ------------------------------------------------------------------------------
 
@@ -297,7 +261,7 @@ class Agent:
         self._ticks += 1
         if deadline_missed:
             self._deadline_misses += 1
-        own = self._tick_own_state()
+        own = self.states.take_own(self.link.state)
         try:
             self._fly(own, deadline_missed)
         except VehicleError as exc:
@@ -346,7 +310,7 @@ class Agent:
 
     def _control_tick(self, cfg: AgentConfig, own: AgentState, deadline_missed: bool) -> None:
         assert self.t0_ns is not None
-        neighbours = self._neighbour_states()
+        neighbours = self.states.neighbour_states()
         alive = self.liveliness.alive()
         not_alive = [n for n in control.neighbours_of(cfg) if str(n) not in alive]
         control_ns = self.clock.now_ns()
@@ -554,7 +518,7 @@ class Agent:
         self._reported_state = state
         dropped = dict(self.counter.counts)
         dropped.update(self.link.stats.dropped_counts())
-        injected = sum(cache.injected_drops for cache in self._caches.values())
+        injected = self.states.injected_drops
         if injected:
             dropped["injected_drop"] = injected  # --fault-drop: the experiment's own losses
         in_mission = self.phase == "running"
@@ -605,84 +569,8 @@ class Agent:
             self._publish_status(force=True)
         except SwarmError:
             pass
-        for cache in self._caches.values():
-            cache.close()
-        self._caches.clear()
-        for resource in (self.queryable, self.token):
-            try:
-                resource.undeclare()
-            except Exception as exc:  # zenoh raises its own error type when already closed
-                _log.debug("undeclare: %s", exc)
-        for closable in (
-            self.commands, self.liveliness, self.state_pub, self.control_pub, self.status_pub, self.config_pub
-        ):
-            try:
-                closable.close()
-            except Exception as exc:
-                _log.debug("close: %s", exc)
-
-
-def _connect_vehicle(link: VehicleLink, opts: AgentOptions, stop: threading.Event) -> bool:
-    """Wait for the vehicle's heartbeat and first state, logging a clear reason meanwhile."""
-    deadline = time.monotonic() + opts.vehicle_timeout_s
-    last_error = ""
-    while not stop.is_set():
         try:
-            link.wait_heartbeat(timeout_s=2.0)
-            link.wait_state(timeout_s=3.0)
-            return True
-        except VehicleError as exc:
-            if str(exc) != last_error:
-                _log.warning("%s (retrying)", exc)
-                last_error = str(exc)
-        if opts.vehicle_timeout_s > 0 and time.monotonic() > deadline:
-            raise VehicleError(f"{last_error} (gave up after {opts.vehicle_timeout_s:g} s)")
-    return False
-
-
-def run_agent(opts: AgentOptions, *, stop: threading.Event | None = None, clock: Clock | None = None) -> int:
-    """The agent process body: session, vehicle, lifecycle, loop; returns the exit code."""
-    stop = stop or threading.Event()
-    clock = clock or WallClock()
-    keys.validate_fleet(opts.fleet)
-    with transport.open_session(opts.zenoh, lease_ms=transport.AGENT_LEASE_MS) as session:
-        status_pub = transport.ReliablePublisher(session, keys.agent_status(opts.fleet, opts.agent_id))
-
-        def early_status(state: str, error: str = "") -> None:
-            status_pub.put(
-                AgentStatus(agent_id=opts.agent_id, stamp_ns=clock.now_ns(), state=state, last_error=error)  # type: ignore[arg-type]
-            )
-
-        early_status("starting")
-        link = VehicleLink(
-            opts.mavlink,
-            out=opts.mavlink_out,
-            system_id=opts.vehicle_sysid,
-            key=opts.mavlink_key,
-            clock=clock,
-        )
-        with link:
-            early_status("connecting")
-            try:
-                if not _connect_vehicle(link, opts, stop):
-                    early_status("stopped")
-                    status_pub.close()
-                    return 0
-            except VehicleError as exc:
-                _log.error("%s", exc)
-                early_status("error", str(exc))
-                status_pub.close()
-                return 1
-            vs = link.state()
-            _log.info(
-                "vehicle %s connected on %s: %s, %s, position from %s",
-                link.system_id, opts.mavlink, "armed" if link.armed else "disarmed", link.mode_name,
-                vs.geodetic_source if vs else "?",
-            )
-            status_pub.close()
-            agent = Agent(opts, session, link, clock=clock, stop=stop)
-            try:
-                return agent.run()
-            finally:
-                agent.shutdown()
+            self._endpoints.close()
+        except Exception as exc:  # e.g. the session already closed: every release was tried
+            _log.debug("release: %s", exc)
 

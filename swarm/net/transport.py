@@ -13,6 +13,8 @@
 - Liveliness: one token per process (`declare_alive`) and a watcher (`LivelinessWatcher`).
 
 Malformed payloads are counted in a DropCounter and dropped, never raised into a callback.
+Every wrapper is a context manager (`with StatePublisher(...) as pub:`); close() undeclares
+what it declared and is idempotent, so an ExitStack can release a process's endpoints at once.
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any, Generic, TypeVar
+from types import TracebackType
+from typing import Any, Generic, Self, TypeVar
 
 import msgspec
 import zenoh
@@ -198,19 +201,45 @@ def _payload(sample: zenoh.Sample) -> bytes:
     return sample.payload.to_bytes()
 
 
-class _Publisher:
+class _Declared:
+    """What a wrapper declared on the session: undeclared once by close() or at `with` exit."""
+
+    _declared: tuple[Any, ...] = ()
+
+    def _declare(self, *entities: Any) -> None:
+        self._declared = self._declared + entities
+
+    def close(self) -> None:
+        declared, self._declared = self._declared, ()
+        failed: Exception | None = None
+        for entity in reversed(declared):
+            try:
+                entity.undeclare()
+            except Exception as exc:  # zenoh's own error (e.g. the session already closed)
+                failed = failed or exc
+        if failed is not None:
+            raise TransportError(f"{type(self).__name__}: undeclare failed: {failed}") from failed
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+class _Publisher(_Declared):
     def __init__(self, session: zenoh.Session, key: str, **qos: Any) -> None:
         self.key = key
         self._pub = session.declare_publisher(key, **qos)
+        self._declare(self._pub)
 
     def put(self, msg: msgspec.Struct) -> None:
         self._pub.put(encode(msg))
 
     def put_bytes(self, payload: bytes) -> None:
         self._pub.put(payload)
-
-    def close(self) -> None:
-        self._pub.undeclare()
 
 
 class StatePublisher(_Publisher):
@@ -263,7 +292,7 @@ class FaultInjection:
         return self.drop_ratio > 0.0 or self.delay_s > 0.0
 
 
-class LatestCache(Generic[_T]):
+class LatestCache(_Declared, Generic[_T]):
     """Latest decoded message per agent from a RingChannel; poll() drains it (never blocks).
 
     With a FaultInjection, samples are dropped at random and/or held back by a fixed delay
@@ -293,6 +322,7 @@ class LatestCache(Generic[_T]):
         self._on_sample = on_sample
         self._latest: dict[int, tuple[_T, int]] = {}
         self._sub = session.declare_subscriber(keyexpr, zenoh.handlers.RingChannel(capacity))
+        self._declare(self._sub)
 
     def poll(self) -> dict[int, tuple[_T, int]]:
         """Drain what arrived; return {agent id: (message, receive time ns)}."""
@@ -343,11 +373,8 @@ class LatestCache(Generic[_T]):
     def forget(self, ident: int) -> None:
         self._latest.pop(ident, None)
 
-    def close(self) -> None:
-        self._sub.undeclare()
 
-
-class Inbox(Generic[_T]):
+class Inbox(_Declared, Generic[_T]):
     """FIFO of decoded messages filled from a callback (appending never blocks)."""
 
     def __init__(
@@ -363,6 +390,7 @@ class Inbox(Generic[_T]):
         self._queue: deque[tuple[str, _T]] = deque(maxlen=maxlen)
         self._event = threading.Event()
         self._sub = session.declare_subscriber(keyexpr, self._on_sample)
+        self._declare(self._sub)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
@@ -386,9 +414,6 @@ class Inbox(Generic[_T]):
     def wait(self, timeout_s: float) -> bool:
         """Block (outside any callback) until something arrived or the timeout passed."""
         return self._event.wait(timeout_s)
-
-    def close(self) -> None:
-        self._sub.undeclare()
 
 
 def serve_config(
@@ -462,9 +487,10 @@ def send_command(
     expected = set(expect)
     counter = counter or DropCounter()
     acks: dict[int, CommandAck] = {}
-    inbox = Inbox(session, keys.all_agent_acks(fleet), CommandAck, counter)
-    pub = ReliablePublisher(session, keys.fleet_cmd(fleet))
-    try:
+    with (
+        Inbox(session, keys.all_agent_acks(fleet), CommandAck, counter) as inbox,
+        ReliablePublisher(session, keys.fleet_cmd(fleet)) as pub,
+    ):
         for _attempt in range(retries + 1):
             missing = expected - set(acks)
             if not missing:
@@ -477,12 +503,9 @@ def send_command(
                     if ack.cmd_id == cmd.cmd_id and ack.agent_id in expected:
                         acks[ack.agent_id] = ack
         return acks
-    finally:
-        inbox.close()
-        pub.close()
 
 
-class CommandListener:
+class CommandListener(_Declared):
     """Agent side of fleet commands: new commands for this agent, deduplicated by cmd_id."""
 
     def __init__(
@@ -490,7 +513,9 @@ class CommandListener:
     ) -> None:
         self.agent_id = agent_id
         self._inbox = Inbox(session, keys.fleet_cmd(fleet), FleetCommand, counter)
+        self._declare(self._inbox)
         self._ack_pub = ReliablePublisher(session, keys.agent_ack(fleet, agent_id))
+        self._declare(self._ack_pub)
         self._answered: dict[str, CommandAck] = {}
 
     def drain(self) -> list[FleetCommand]:
@@ -523,17 +548,13 @@ class CommandListener:
     def wait(self, timeout_s: float) -> bool:
         return self._inbox.wait(timeout_s)
 
-    def close(self) -> None:
-        self._inbox.close()
-        self._ack_pub.close()
-
 
 def declare_alive(session: zenoh.Session, fleet: str, role: str, ident: int | str) -> Any:
     """A liveliness token for this process; it disappears when the session dies or closes."""
     return session.liveliness().declare_token(keys.alive(fleet, role, ident))
 
 
-class LivelinessWatcher:
+class LivelinessWatcher(_Declared):
     """Which processes of a role are alive, with timestamped join/leave events."""
 
     def __init__(self, session: zenoh.Session, fleet: str, role: str) -> None:
@@ -544,6 +565,7 @@ class LivelinessWatcher:
         self._sub = session.liveliness().declare_subscriber(
             keys.alive_role(fleet, role), self._on_sample, history=True
         )
+        self._declare(self._sub)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         parsed = keys.parse_alive(str(sample.key_expr))
@@ -567,7 +589,4 @@ class LivelinessWatcher:
             out = list(self._events)
             self._events.clear()
             return out
-
-    def close(self) -> None:
-        self._sub.undeclare()
 

@@ -1,0 +1,139 @@
+"""What an agent tells its neighbours about itself, and what it reads of theirs.
+
+Own state: published as soon as the vehicle reports it (from the MAVLink reader thread), so a
+neighbour's copy is at most one telemetry period old and already carries the velocity of this
+agent's latest command; a tick that finds no new state since the previous tick publishes the
+latest one again, so there is at least one state per tick. Whether a state may go out at all
+is the Agent's call (`may_publish`: only while it controls its vehicle).
+
+Neighbour states: one RingChannel cache per neighbour the configuration names (LatestCache),
+drained by the control tick, never blocking the session.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Callable, Iterable
+from typing import Any, Self
+
+from swarm.mavlink.link import VehicleState
+from swarm.messages import AgentState
+from swarm.net import keys, transport
+
+__all__ = ["StateExchange"]
+
+
+class StateExchange:
+    """The agent's state publisher and its neighbours' caches (a context manager: close()
+    undeclares all of them)."""
+
+    def __init__(
+        self,
+        session: Any,
+        fleet: str,
+        agent_id: int,
+        counter: transport.DropCounter,
+        *,
+        may_publish: Callable[[], bool],
+        faults: transport.FaultInjection | None = None,
+    ) -> None:
+        self.session = session
+        self.fleet = fleet
+        self.me = agent_id
+        self._counter = counter
+        self._may_publish = may_publish
+        self._faults = faults
+        self._caches: dict[int, transport.LatestCache] = {}
+        self._seq = 0
+        self._lock = threading.Lock()
+        self._own: AgentState | None = None
+        self._fresh = False  # published since the last tick
+        self.publisher = transport.StatePublisher(session, keys.agent_state(fleet, agent_id))
+
+    # --- own state (MAVLink reader thread and tick) ----------------------------------------
+
+    def publish_own(self, vs: VehicleState) -> AgentState:
+        """Stamp and number the vehicle's state; publish it if may_publish()."""
+        local = list(vs.position_local_ned_m)
+        if not all(math.isfinite(x) for x in local):
+            local = []
+        with self._lock:
+            self._seq += 1
+            own = AgentState(
+                agent_id=self.me,
+                seq=self._seq,
+                stamp_ns=vs.stamp_ns,
+                lat_deg=vs.lat_deg,
+                lon_deg=vs.lon_deg,
+                alt_m=vs.alt_m,
+                velocity_ned_m_s=list(vs.velocity_ned_m_s),
+                yaw_rad=vs.yaw_rad,
+                position_local_ned_m=local,
+            )
+            if self._may_publish():
+                self.publisher.put(own)
+            self._own = own
+            self._fresh = True
+        return own
+
+    def take_own(self, latest: Callable[[], VehicleState | None]) -> AgentState | None:
+        """The own state for this tick: the one published since the previous tick, or (none
+        was) the vehicle's latest state, published again."""
+        with self._lock:
+            own, fresh = self._own, self._fresh
+            self._fresh = False
+        if not fresh:
+            vs = latest()
+            if vs is not None:
+                own = self.publish_own(vs)
+                with self._lock:
+                    self._fresh = False
+        return own
+
+    # --- neighbours -------------------------------------------------------------------------
+
+    def follow(self, neighbours: Iterable[int]) -> None:
+        """Listen to exactly these neighbours' states (a new configuration)."""
+        wanted = set(neighbours)
+        for nid in list(self._caches):
+            if nid not in wanted:
+                self._caches.pop(nid).close()
+        for nid in wanted - set(self._caches):
+            self._caches[nid] = transport.LatestCache(
+                self.session, keys.agent_state(self.fleet, nid), AgentState, self._counter,
+                faults=self._faults,
+            )
+
+    def neighbour_states(self) -> dict[int, AgentState]:
+        states: dict[int, AgentState] = {}
+        for nid, cache in self._caches.items():
+            latest = cache.poll().get(nid)
+            if latest is not None:
+                states[nid] = latest[0]
+        return states
+
+    @property
+    def injected_drops(self) -> int:
+        """Neighbour states discarded by --fault-drop (the experiment's own losses)."""
+        return sum(cache.injected_drops for cache in self._caches.values())
+
+    # --- lifecycle --------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Undeclare the caches, then the publisher (each is tried; the first failure raises)."""
+        caches, self._caches = list(self._caches.values()), {}
+        failed: Exception | None = None
+        for closable in [*caches, self.publisher]:
+            try:
+                closable.close()
+            except Exception as exc:
+                failed = failed or exc
+        if failed is not None:
+            raise failed
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
