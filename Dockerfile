@@ -6,6 +6,7 @@ COPY swarm ./swarm
 COPY agent_proc ./agent_proc
 COPY ground_station ./ground_station
 COPY sitl_plant ./sitl_plant
+COPY bench ./bench
 COPY scenarios ./scenarios
 RUN pip install --no-cache-dir -e .
 ENV PYTHONUNBUFFERED=1

@@ -1,17 +1,19 @@
 """Agent processes in a real run: CPU and memory per agent, data age and loop timing.
 
-Starts the SITL plant and one agent process per scenario agent (the test harness of
-tests/harness.py: the same processes `swarm run` starts), uploads the scenario's
-configurations at the requested control rate, takes off, starts, and measures over a window
-after a warm-up:
-  - per agent: CPU % of one core (psutil, user + system) and resident memory (MB);
-  - from every control report: data age (oldest input at the control instant, before
-    extrapolation), compute time (state read to setpoint sent), period jitter, deadline misses;
-  - from the plant's truth: the formation's max |e| over the window, the number of plant
+One real run of the scenario at the requested control rate by the fleet runner (bench.fleet:
+the SITL plant, the recorder and one agent process per scenario agent as `swarm run` starts
+them, the mission driven by one-shot ground station commands), measured over a window after a
+warm-up (mission time warmup .. warmup + seconds):
+  - per agent: CPU % of one core (psutil, user + system) and resident memory (MB), the
+    processes found by their `--fleet`; threads, counted mid-mission;
+  - from every recorded control report in the window: data age (oldest input at the control
+    instant, before extrapolation), compute time (state read to setpoint sent), period
+    jitter, deadline misses, holding ticks;
+  - from the recorded truth: the formation's max |e| over the window, the number of plant
     stalls (> 3 telemetry periods without a frame) and the 1-minute load average: context for
     the timing on a shared box.
 
-    python -m bench.bench_agent [--scenario scenarios/paper_square.toml] [--rates 50] [--seconds 20] [--json]
+    swarm bench agent [--scenario scenarios/paper_square.toml] [--rates 50] [--seconds 20] [--json]
 Results: bench/results/agent.json.
 """
 
@@ -22,107 +24,117 @@ import os
 import sys
 import tempfile
 import time
+import uuid
 from pathlib import Path
+from typing import Any
 
-import msgspec
 import numpy as np
-import psutil
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "tests"))
-
-from bench.common import emit, percentiles, write_results  # noqa: E402
+from bench.common import csv, emit, percentiles, write_results
+from bench.fleet import FleetRun, run_fleet, scenario_text
+from bench.tables import get
 
 __all__ = ["main", "bench_rate"]
 
-
-def _cpu_s(proc: psutil.Process) -> float:
-    t = proc.cpu_times()
-    return t.user + t.system
+PLANT_STALL_S = 0.06  # three 50 Hz telemetry periods without a truth frame
 
 
-def bench_rate(scenario: Path, rate_hz: float, seconds: float, warmup_s: float = 3.0) -> dict:
-    from conftest import Procs
-    from harness import FleetHarness, formation_metrics, plan_configs
+def _window_metrics(mcap: Path, window_s: tuple[float, float]) -> dict[str, Any]:
+    """The control reports and the truth of a recorded run, over a mission-time window."""
+    from swarm.recording.report import edge_geometry
+    from swarm.recording.rundata import iter_control_heads, load_run
 
-    with tempfile.TemporaryDirectory(prefix="bench_agent_") as tmp:
-        procs = Procs(Path(tmp))
-        try:
-            fleet = f"bagent{int(time.time() * 1000) % 10**8}"
-            configs = {
-                i: msgspec.structs.replace(cfg, rate_hz=rate_hz)
-                for i, cfg in plan_configs(scenario, fleet).items()
-            }
-            with FleetHarness(procs, scenario=scenario, configs=configs, fleet=fleet) as run:
-                run.start_plant()
-                run.start_agents()
-                run.wait_state("waiting_config")
-                run.upload()
-                run.takeoff()
-                t0 = run.start()
-                run.wait_mission_time(warmup_s)
-                agents = {i: psutil.Process(p.pid) for i, p in run.agents.items()}
-                plant = psutil.Process(run.plant.pid)
-                cpu0 = {i: _cpu_s(p) for i, p in agents.items()}
-                plant0 = _cpu_s(plant)
-                wall0 = time.monotonic()
-                run.wait_mission_time(warmup_s + seconds)
-                wall = time.monotonic() - wall0
-                cpu = {i: 100.0 * (_cpu_s(p) - cpu0[i]) / wall for i, p in agents.items()}
-                plant_cpu = 100.0 * (_cpu_s(plant) - plant0) / wall
-                rss = {i: p.memory_info().rss / 2**20 for i, p in agents.items()}
-                threads = {i: p.num_threads() for i, p in agents.items()}
-                reports = [
-                    r for r in run.controls()
-                    if r.t_s is not None and warmup_s <= r.t_s <= warmup_s + seconds
-                ]
-                frames = run.truth()
-                metrics = formation_metrics(
-                    frames, run.edges(), run.scaling(), t0, (warmup_s, warmup_s + seconds)
-                )
-                load = os.getloadavg()
-        finally:
-            procs.close()
+    lo, hi = window_s
+    reports = [c for c in iter_control_heads(mcap) if c.t_s is not None and lo <= c.t_s <= hi]
+    run = load_run(mcap)
+    geo = edge_geometry(run)
+    err = None
+    if geo is not None:
+        inside = (geo.t >= lo) & (geo.t <= hi)
+        if inside.any():
+            err = float(np.abs(geo.errors[inside]).max())
+    in_window = (run.truth_t >= lo) & (run.truth_t <= hi)
+    stamps = np.sort(run.truth_stamp_ns[in_window])
+    stalls = int(np.sum(np.diff(stamps) > PLANT_STALL_S * 1e9)) if stamps.size > 1 else 0
+    return {"reports": reports, "max_abs_error_m": err, "plant_stalls": stalls}
+
+
+def _row(scenario: Path, n_agents: int, rate_hz: float, seconds: float, run: FleetRun,
+         measured: dict[str, Any]) -> dict[str, Any]:
+    reports = measured["reports"]
+    cpu = get(run.window, "cpu_percent") or {}
+    rss = get(run.window, "rss_mb") or {}
+    agent_cpu, agent_rss = cpu.get("agent") or {}, rss.get("agent") or {}
     age_ms = [1e3 * r.timing.data_age_s for r in reports]
     compute_ms = [1e3 * r.timing.compute_s for r in reports]
     jitter_ms = [1e3 * abs(r.timing.jitter_s) for r in reports if r.timing.period_s > 0]
     misses = sum(r.timing.deadline_missed for r in reports)
     return {
         "scenario": scenario.stem,
-        "agents": len(cpu),
+        "agents": n_agents,
         "rate_hz": rate_hz,
-        "seconds": round(wall, 2),
-        "cpu_percent_per_agent": {"mean": float(np.mean(list(cpu.values()))), "max": max(cpu.values())},
-        "rss_mb_per_agent": {"mean": float(np.mean(list(rss.values()))), "max": max(rss.values())},
-        "threads_per_agent": max(threads.values()),
-        "plant_cpu_percent": plant_cpu,
+        "seconds": seconds,
+        "cpu_percent_per_agent": {
+            "mean": agent_cpu["total"] / n_agents if agent_cpu else None,
+            "max": agent_cpu.get("max"),
+        },
+        "rss_mb_per_agent": {
+            "mean": agent_rss["total"] / n_agents if agent_rss else None,
+            "max": agent_rss.get("max"),
+        },
+        "threads_per_agent": get(run.threads_per_agent or {}, "max"),
+        "plant_cpu_percent": cpu.get("plant"),
         "reports": len(reports),
-        "report_rate_hz_per_agent": len(reports) / wall / max(len(cpu), 1),
+        "report_rate_hz_per_agent": len(reports) / seconds / max(n_agents, 1),
         "data_age_ms": percentiles(age_ms, (50, 90, 99)),
         "compute_ms": percentiles(compute_ms, (50, 99)),
         "period_jitter_ms": percentiles(jitter_ms, (50, 99)),
         "deadline_miss_ratio": misses / max(len(reports), 1),
         "holding_ticks": sum(r.holding for r in reports),
-        "formation_max_abs_error_m": metrics.raw_steady_state_max_abs_error_m,
-        "plant_stalls_over_60ms": metrics.plant_stalls,
-        "load_average_1min": load[0],
+        "formation_max_abs_error_m": measured["max_abs_error_m"],
+        "plant_stalls_over_60ms": measured["plant_stalls"],
+        "load_average_1min": os.getloadavg()[0],
+        "failure": run.failure or None,
     }
 
 
+def bench_rate(scenario: Path, rate_hz: float, seconds: float, warmup_s: float = 3.0) -> dict:
+    """One run of the scenario at rate_hz, measured over [warmup_s, warmup_s + seconds]."""
+    from swarm.formation.scenario import load_scenario
+
+    n_agents = load_scenario(scenario).n_agents
+    with tempfile.TemporaryDirectory(prefix="bench_agent_") as tmp:
+        out = Path(tmp)
+        path = out / "scenario.toml"
+        mission_s = warmup_s + seconds
+        path.write_text(scenario_text(n_agents, rate_hz, mission_s, formation=str(scenario.resolve())))
+        fleet = f"bagent{int(time.time() * 1000) % 10**8}_{uuid.uuid4().hex[:4]}"
+        run = run_fleet(path, n_agents, mission_s, out / "run", warmup_s=warmup_s, fleet=fleet)
+        mcap = out / "run" / "run.mcap"
+        measured = (
+            _window_metrics(mcap, (warmup_s, mission_s))
+            if mcap.exists()
+            else {"reports": [], "max_abs_error_m": None, "plant_stalls": None}
+        )
+        return _row(scenario, n_agents, rate_hz, seconds, run, measured)
+
+
 def main(argv: list[str] | None = None) -> int:
+    from swarm.formation.scenario import bundled
+
+    argv = sys.argv[1:] if argv is None else argv
     parser = argparse.ArgumentParser(prog="swarm bench agent", description=__doc__.splitlines()[0])
-    parser.add_argument("--scenario", type=Path, default=REPO / "scenarios" / "paper_square.toml")
+    parser.add_argument("--scenario", type=Path, default=bundled("paper_square.toml"))
     parser.add_argument("--rates", default="50", help="comma-separated control rates, Hz")
     parser.add_argument("--seconds", type=float, default=20.0, help="measurement window per rate")
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
-    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    args = parser.parse_args(argv)
     rows = []
-    for rate in (float(r) for r in args.rates.split(",")):
+    for rate in csv(args.rates, float):
         row = bench_rate(args.scenario, rate, args.seconds)
         emit(row, args.json)
         rows.append(row)
-    path = write_results("agent", rows, "python -m bench.bench_agent " + " ".join(argv or sys.argv[1:]))
+    path = write_results("agent", rows, "swarm bench agent " + " ".join(argv))
     if not args.json:
         print(f"wrote {path}")
     return 0

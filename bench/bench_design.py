@@ -18,17 +18,13 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from bench.common import emit, write_results  # noqa: E402
-from swarm.formation.design import design_parameters  # noqa: E402
-from swarm.formation.graph import henneberg_framework  # noqa: E402
-from swarm.formation.rigidity import check_rigidity  # noqa: E402
-from swarm.formation.scenario import bundled, henneberg_scenario_toml, load_scenario, parse_scenario  # noqa: E402
-from swarm.formation.sim import simulate  # noqa: E402
+from bench.common import emit, write_results
+from swarm.formation.design import design_parameters
+from swarm.formation.graph import henneberg_framework
+from swarm.formation.rigidity import check_rigidity
+from swarm.formation.scenario import bundled, henneberg_scenario_toml, load_scenario, parse_scenario
+from swarm.formation.sim import simulate
 
 __all__ = ["main", "time_design", "time_simulation"]
 
@@ -78,7 +74,7 @@ def time_simulation(n_agents: int, mode: str, seconds: float) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="bench_design", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="swarm bench design", description=__doc__.split("\n")[0])
     p.add_argument("--agents", default="100,1000,10000", help="per-agent design sizes")
     p.add_argument("--kernel-start", type=int, default=25, help="first kernel-method size (doubles)")
     p.add_argument("--kernel-limit", type=float, default=60.0, help="stop the kernel series above this, s")

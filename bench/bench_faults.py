@@ -22,16 +22,14 @@ process (one per fault and repeat, on one long clean mission):
                   (kill time - last log time of the recovered file)
   ground_sigkill  the ground station SIGKILLed: the fleet's p90 max |e| over the next 5 s
 
-    python bench/bench_faults.py [--duration 30] [--repeat 1] [--skip-injection]
-                                 [--skip-process] [--keep DIR] [--json] [--results FILE]
-    swarm bench faults ...
+    swarm bench faults [--duration 30] [--repeat 1] [--skip-injection]
+                       [--skip-process] [--keep DIR] [--json] [--results FILE]
 Writes bench/results/faults.json (or --results FILE).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import signal
 import subprocess
@@ -45,16 +43,15 @@ from typing import Any
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from bench.common import RESULTS, emit, machine  # noqa: E402
+from bench.common import PY, REPO, RESULTS, emit, stop_on_sigterm, write_rows
+from bench.tables import faults_summary_rows, faults_table
+from swarm.formation.scenario import bundled
+from swarm.process import Child, ProcessGroup
 
 __all__ = ["main", "Fleet", "steady_state_row", "process_rows", "MODES", "REQUIRED_KEYS"]
 
-PY = sys.executable
 NS = 1_000_000_000
-SCENARIO = REPO / "scenarios" / "paper_square.toml"
+SCENARIO = bundled("paper_square.toml")
 MODES: dict[str, list[str]] = {
     "clean": [],
     "drop_0.2": ["--fault-drop", "0.2"],
@@ -86,7 +83,8 @@ class Fleet:
         self.edges = sorted({(e.edge, e.tail, e.head, e.d_star_m) for c in self.configs.values()
                              for e in c.edges})
         self.spec = next(iter(self.configs.values())).scaling
-        self.children: dict[str, subprocess.Popen] = {}
+        self.group = ProcessGroup(self.logs, cwd=REPO)
+        self.children: dict[str, Child] = {}  # the latest child of each name
         self._raw: dict[str, list[bytes]] = {"truth": [], "control": [], "status": []}
         self._decoded: dict[str, list[Any]] = {"truth": [], "control": [], "status": []}
         self._cursor = {"truth": 0, "control": 0, "status": 0}
@@ -113,33 +111,17 @@ class Fleet:
         self.agent_port_base = base
         return {c.name: list(c.argv) for c in plan_commands(plan)}
 
-    def start_child(self, name: str, argv: list[str]) -> subprocess.Popen:
-        log = open(self.logs / f"{name}.log", "wb")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                cwd=REPO, env=env, start_new_session=True)
-        log.close()
-        self.children[name] = proc
-        return proc
+    def start_child(self, name: str, argv: list[str]) -> Child:
+        child = self.group.start(name, argv)
+        self.children[name] = child
+        return child
 
     def log(self, name: str) -> str:
-        path = self.logs / f"{name}.log"
-        return path.read_text(errors="replace") if path.exists() else ""
+        return self.group.log(name)
 
     def stop_child(self, name: str, timeout_s: float = 10.0) -> int | None:
-        proc = self.children[name]
-        if proc.poll() is None:
-            for sig in (signal.SIGCONT, signal.SIGTERM):
-                try:
-                    os.killpg(proc.pid, sig)
-                except ProcessLookupError:
-                    pass
-            try:
-                proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(5)
-        return proc.returncode
+        """CONT + TERM to the child's group, KILL after timeout_s (swarm.process)."""
+        return self.children[name].stop(timeout_s)
 
     def __enter__(self) -> Fleet:
         try:
@@ -402,7 +384,7 @@ def _agent_sigkill(fl: Fleet, k: int) -> dict[str, Any]:
     name = "agent2" if k == 0 else f"agent2_restart{k}"
     fl.agents_alive.events()
     kill_ns = time.time_ns()
-    os.killpg(fl.children[name].pid, signal.SIGKILL)
+    fl.children[name].signal(signal.SIGKILL)
     fl.children[name].wait(10)
     gone = _wait(lambda: next((ns for i, alive, ns in fl.agents_alive.events() if i == "2" and not alive),
                               None), 10, "agent 2's token to go")
@@ -426,14 +408,14 @@ def _agent_sigstop(fl: Fleet, k: int) -> dict[str, Any]:
     proc = fl.children["agent3"]
     fl.agents_alive.events()
     hang_ns = time.time_ns()
-    os.killpg(proc.pid, signal.SIGSTOP)
+    proc.signal(signal.SIGSTOP)
     try:
         gone = _wait(lambda: next((ns for i, alive, ns in fl.agents_alive.events() if i == "3" and not alive),
                                   None), 10, "agent 3's lease to expire")
         time.sleep(0.5)
         until = time.time_ns()
     finally:
-        os.killpg(proc.pid, signal.SIGCONT)
+        proc.signal(signal.SIGCONT)
     cont_ns = time.time_ns()
     row = {
         "kind": "process", "fault": "agent_sigstop", "repeat": k,
@@ -458,21 +440,20 @@ def _agent_sigstop(fl: Fleet, k: int) -> dict[str, Any]:
 
 
 def _recorder_sigkill(fl: Fleet) -> dict[str, Any]:
-    from mcap.reader import make_reader
+    from swarm.recording.mcap_io import summarize
 
     _converged(fl)
     proc = fl.children["recorder"]
     kill_ns = time.time_ns()
-    os.killpg(proc.pid, signal.SIGKILL)
+    proc.signal(signal.SIGKILL)
     proc.wait(10)
     mcap = fl.out / "run.mcap"
     done = subprocess.run(["nice", "-n", "10", PY, "-m", "swarm", "recover", str(mcap)],
                           cwd=REPO, capture_output=True, text=True, timeout=300)
     row: dict[str, Any] = {"kind": "process", "fault": "recorder_sigkill", "recover_exit": done.returncode}
     if done.returncode == 0:
-        with open(mcap.with_name("run.recovered.mcap"), "rb") as f:
-            stats = make_reader(f).get_summary().statistics  # type: ignore[union-attr]
-        row |= {"lost_s": (kill_ns - stats.message_end_time) / NS, "recovered_messages": stats.message_count}
+        recovered = summarize(mcap.with_name("run.recovered.mcap"))
+        row |= {"lost_s": (kill_ns - (recovered.end_ns or 0)) / NS, "recovered_messages": recovered.messages}
     fl.start_child("recorder_restart", fl.commands["recorder"])
     return row
 
@@ -481,7 +462,7 @@ def _ground_sigkill(fl: Fleet) -> dict[str, Any]:
     _converged(fl)
     proc = fl.children["ground"]
     kill_ns = time.time_ns()
-    os.killpg(proc.pid, signal.SIGKILL)
+    proc.signal(signal.SIGKILL)
     proc.wait(10)
     _wait(lambda: fl.truth() and fl.truth()[-1].stamp_ns > kill_ns + 5 * NS, 20, "5 s of truth")
     q = fl.quantiles(kill_ns, kill_ns + 5 * NS)
@@ -492,38 +473,7 @@ def _ground_sigkill(fl: Fleet) -> dict[str, Any]:
 # --- entry point -----------------------------------------------------------------------------
 
 
-def summary_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per mode, the median over its valid steady-state repeats."""
-    out = []
-    for mode in MODES:
-        valid = [r for r in rows if r["kind"] == "steady_state" and r["mode"] == mode and r["valid"]]
-        if not valid:
-            continue
-        med = {k: float(np.median([r[k] for r in valid])) for k in (
-            "steady_state_max_abs_error_m", "rms_error_m", "p50_max_abs_error_m",
-            "p90_max_abs_error_m", "data_age_ms_p50")}
-        out.append({"kind": "summary", "mode": mode, "valid_runs": len(valid),
-                    "runs": sum(r["kind"] == "steady_state" and r["mode"] == mode for r in rows), **med})
-    return out
-
-
-def markdown_table(rows: list[dict[str, Any]]) -> str:
-    lines = ["| mode (median of valid runs) | steady-state max abs e (m) | rms (m) |"
-             " p50 / p90 max abs e (m) | data age p50 (ms) |",
-             "| --- | --- | --- | --- | --- |"]
-    for r in rows:
-        if r["kind"] == "summary":
-            lines.append(
-                f"| {r['mode']} ({r['valid_runs']}/{r['runs']}) | {r['steady_state_max_abs_error_m']:.4f} | {r['rms_error_m']:.4f} |"
-                f" {r['p50_max_abs_error_m']:.4f} / {r['p90_max_abs_error_m']:.4f} |"
-                f" {r['data_age_ms_p50']:.1f} |"
-            )
-    return "\n".join(lines)
-
-
 def main(argv: list[str] | None = None) -> int:
-    from bench.bench_scale import stop_on_sigterm
-
     parser = argparse.ArgumentParser(
         prog="swarm bench faults", description=__doc__.splitlines()[0],
         formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1],
@@ -560,13 +510,11 @@ def main(argv: list[str] | None = None) -> int:
         except (RuntimeError, OSError) as exc:
             rows.append({"kind": "process", "fault": "aborted", "failure": str(exc)})
             emit(rows[-1], args.json)
-    rows += summary_rows(rows)
-    command = "python bench/bench_faults.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    args.results.parent.mkdir(parents=True, exist_ok=True)
-    args.results.write_text(json.dumps(
-        {"command": command.strip(), "machine": machine(), "results": rows}, indent=2))
+    rows += faults_summary_rows(rows, MODES)
+    command = "swarm bench faults " + " ".join(sys.argv[1:] if argv is None else argv)
+    write_rows(args.results, rows, command.strip())
     if not args.json:
-        print(markdown_table(rows))
+        print(faults_table(rows))
         print(f"wrote {args.results}")
     return 0
 

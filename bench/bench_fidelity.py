@@ -34,15 +34,12 @@ from typing import Any
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from bench.common import PY, REPO, RESULTS, emit, stop_on_sigterm, write_rows
+from bench.fleet import run_fleet, scenario_text
+from bench.tables import fidelity_table, median_row
 
-from bench.bench_scale import median_row, run_fleet, scenario_text, stop_on_sigterm, write_rows  # noqa: E402
-from bench.common import RESULTS, emit  # noqa: E402
+__all__ = ["main", "bench_fidelity", "REQUIRED_KEYS"]
 
-__all__ = ["main", "bench_fidelity", "REQUIRED_KEYS", "markdown_table"]
-
-PY = sys.executable
 REFERENCE_HZ = 500.0
 REQUIRED_KEYS = (
     "mode",
@@ -95,7 +92,7 @@ def _scenario_frame(truth_ned: np.ndarray, dims: int, altitude_m: float) -> np.n
 
 def compare(mcap: Path, scenario, ref: _Reference) -> dict[str, Any]:
     """Edge-length and position differences of a recording's truth from the reference."""
-    from swarm.recording.report import load_run
+    from swarm.recording.rundata import load_run
 
     run = load_run(mcap)
     t = run.truth_t
@@ -262,33 +259,6 @@ def bench_fidelity(
     return rows
 
 
-def _fmt(x: Any) -> str:
-    if x is None:
-        return "-"
-    if isinstance(x, float):
-        return f"{x:.3g}"
-    return str(x)
-
-
-def markdown_table(rows: list[dict[str, Any]]) -> str:
-    lines = [
-        "| mode | ss max abs e (m) | minus continuous (m) | edge-length diff max / steady max (m) |"
-        " position diff max / steady max / rms (m) | initial offset (m) |",
-        "| --- | --- | --- | --- | --- | --- |",
-    ]
-    for r in rows:
-        de = r.get("edge_length_diff_m") or {}
-        dp = r.get("position_diff_m") or {}
-        lines.append(
-            f"| {r.get('label', r['mode'])} | {_fmt(r.get('steady_state_max_abs_error_m'))}"
-            f" | {_fmt(r.get('steady_state_error_minus_continuous_m'))}"
-            f" | {_fmt(de.get('max'))} / {_fmt(de.get('steady_max'))}"
-            f" | {_fmt(dp.get('max'))} / {_fmt(dp.get('steady_max'))} / {_fmt(dp.get('rms'))}"
-            f" | {_fmt(r.get('initial_offset_m'))} |"
-        )
-    return "\n".join(lines)
-
-
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(prog="swarm bench fidelity", description=__doc__.split("\n")[0])
@@ -309,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     write_rows(args.results, rows, "swarm bench fidelity " + " ".join(argv))
     if not args.json:
-        print(markdown_table(rows))
+        print(fidelity_table(rows))
         print(f"results: {args.results}")
     return 0
 

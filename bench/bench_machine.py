@@ -18,15 +18,11 @@ import json
 import subprocess
 import sys
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from bench.common import emit, write_results  # noqa: E402
+from bench.common import emit, write_results
 
 __all__ = ["main", "lateness_loop", "STALL_S"]
 
@@ -55,7 +51,7 @@ def _child(seconds: float, rate_hz: float) -> None:
 def bench_machine(seconds: float, loops: int, rate_hz: float, as_json: bool) -> list[dict[str, Any]]:
     procs = [
         subprocess.Popen(
-            [sys.executable, __file__, "--child", str(seconds), str(rate_hz)],
+            [sys.executable, "-m", "bench.bench_machine", "--child", str(seconds), str(rate_hz)],
             stdout=subprocess.PIPE,
         )
         for _ in range(loops)

@@ -22,15 +22,12 @@ import tempfile
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+import numpy as np
+import psutil
 
-import numpy as np  # noqa: E402
-import psutil  # noqa: E402
-
-from bench.common import emit, write_results  # noqa: E402
-from sitl_plant.testing import PlantProcess, free_udp_base  # noqa: E402
-from swarm.mavlink import codec  # noqa: E402
+from bench.common import emit, write_results
+from sitl_plant.testing import PlantProcess, free_udp_base
+from swarm.mavlink import codec
 
 __all__ = ["main", "count_local_position"]
 
@@ -166,7 +163,7 @@ def run_one(vehicles: int, seconds: float, telemetry_hz: float, setpoint_hz: flo
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="bench_plant", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="swarm bench plant", description=__doc__.split("\n")[0])
     p.add_argument("--vehicles", default="10,100,250", help="comma-separated fleet sizes")
     p.add_argument("--seconds", type=float, default=10.0, help="measurement window per size")
     p.add_argument("--telemetry-hz", type=float, default=50.0)

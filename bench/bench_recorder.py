@@ -9,7 +9,7 @@
    direct RunWriter write of one agent-minute (no Zenoh).
 3. Writer alone: RunWriter.write messages/s in-process.
 
-    python -m bench.bench_recorder [--agents 10,50,100,200] [--seconds 5] [--json]
+    swarm bench recorder [--agents 10,50,100,200] [--seconds 5] [--json]
 Writes bench/results/recorder.json.
 """
 
@@ -19,7 +19,6 @@ import argparse
 import json
 import os
 import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -27,14 +26,11 @@ from pathlib import Path
 
 import psutil
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from bench.common import PY, REPO, emit, write_results
+from swarm.net import keys
+from swarm.process import Child, start, stop_all
+from swarm.recording.mcap_io import RunWriter, summarize
 
-from bench.common import emit, write_results  # noqa: E402
-from swarm.net import keys  # noqa: E402
-from swarm.recording.mcap_io import RunWriter, summarize  # noqa: E402
-
-PY = sys.executable
 AGENTS_PER_PUBLISHER = 50
 
 # One publisher process: agents first..first+count-1, state + control each at `rate` Hz.
@@ -119,35 +115,27 @@ def bench_throughput(
     fleet = f"benchrec{os.getpid()}_{agents}"
     tmp = Path(tempfile.mkdtemp(prefix="bench_rec_"))
     out = tmp / "run.mcap"
-    rec_log = open(tmp / "recorder.log", "w+")
+    rec_log = tmp / "recorder.log"
     if handler == "count":
         argv = [PY, "-c", _COUNT_CODE, fleet]
     else:
         argv = [PY, "-m", "swarm", "record", "--fleet", fleet, "--out", str(out), "--json"]
         argv += ["--handler", handler]
-    rec = subprocess.Popen(
-        argv,
-        stdout=rec_log,
-        stderr=subprocess.STDOUT,
-        cwd=REPO,
-        start_new_session=True,
-    )
-    pubs: list[subprocess.Popen] = []
+    rec = start(argv, name="recorder", log=rec_log, cwd=REPO)
+    pubs: list[Child] = []
     try:
         deadline = time.monotonic() + 30
-        while "recording" not in (tmp / "recorder.log").read_text() and time.monotonic() < deadline:
+        while "recording" not in rec.log() and time.monotonic() < deadline:
             time.sleep(0.05)
         rproc = psutil.Process(rec.pid)
         for first in range(1, agents + 1, AGENTS_PER_PUBLISHER):
             count = min(AGENTS_PER_PUBLISHER, agents - first + 1)
             pubs.append(
-                subprocess.Popen(
+                start(
                     [PY, "-c", _PUB_CODE, fleet, str(first), str(count), str(rate_hz), str(seconds)],
-                    stdout=subprocess.PIPE,
-                    stderr=subprocess.STDOUT,
-                    text=True,
+                    name=f"publisher{first}",
+                    pipe=True,
                     cwd=REPO,
-                    start_new_session=True,
                 )
             )
         # CPU of the recorder over the publishing window only (from the first "ready" line).
@@ -167,20 +155,14 @@ def bench_throughput(
                     sent += row["sent"]
                     pub_seconds = max(pub_seconds, row["seconds"])
         wall1 = time.monotonic()
-        os.killpg(rec.pid, signal.SIGINT)
+        rec.signal(signal.SIGINT)
         rec.wait(120)
-        rec_log.seek(0)
-        text = rec_log.read()
+        text = rec.log()
         summary = json.loads(text[text.index("{") :])
         # to the recorder's exit, so the backlog it drained after the publishers stopped counts
         cpu1 = summary["process_cpu_s"]
     finally:
-        for p in pubs:
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
-        if rec.poll() is None:
-            os.killpg(rec.pid, signal.SIGKILL)
-        rec_log.close()
+        stop_all([*pubs, rec])  # the ones still running: a failure above
     if handler == "count":
         size_b = 0
         recorded = summary["messages"]

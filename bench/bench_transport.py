@@ -18,14 +18,10 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from bench.common import emit, percentiles, write_results  # noqa: E402
-from swarm.messages import AgentState, decode  # noqa: E402
-from swarm.net import keys, transport  # noqa: E402
+from bench.common import emit, percentiles, write_results
+from swarm.messages import AgentState, decode
+from swarm.net import keys, transport
 
 _PUB_CODE = r"""
 import sys, time, threading, signal
@@ -75,12 +71,11 @@ def bench_fanin(publishers: int, seconds: float, rate_hz: float = 50.0) -> dict:
     with transport.open_session() as session:
         sub = session.declare_subscriber(keys.all_agent_states(fleet), on_sample)
         first = 1
-        env = dict(os.environ, PYTHONPATH=str(REPO))
         for count in per:
             children.append(
                 subprocess.Popen(
                     [sys.executable, "-c", _PUB_CODE, fleet, str(first), str(count), str(rate_hz)],
-                    stdout=subprocess.PIPE, env=env,
+                    stdout=subprocess.PIPE,
                 )
             )
             first += count
@@ -117,13 +112,13 @@ def bench_fanin(publishers: int, seconds: float, rate_hz: float = 50.0) -> dict:
 
 _ECHO_ZENOH = r"""
 import sys, threading, signal
-from swarm.net import transport
-fleet = sys.argv[1]
+from swarm.net import keys, transport
+root = keys.fleet_root(sys.argv[1])
 stop = threading.Event()
 signal.signal(signal.SIGTERM, lambda *_: stop.set())
 with transport.open_session() as s:
-    pub = s.declare_publisher(f"swarm/{fleet}/bench/pong")
-    sub = s.declare_subscriber(f"swarm/{fleet}/bench/ping", lambda smp: pub.put(smp.payload))
+    pub = s.declare_publisher(f"{root}/bench/pong")
+    sub = s.declare_subscriber(f"{root}/bench/ping", lambda smp: pub.put(smp.payload))
     print("ready", flush=True)
     stop.wait()
 """
@@ -140,18 +135,18 @@ while True:
 
 
 def bench_floor(rounds: int = 500) -> list[dict]:
-    from pymavlink.dialects.v20 import common as mavlink2
+    from swarm.mavlink import codec
 
-    env = dict(os.environ, PYTHONPATH=str(REPO))
     rows = []
     fleet = f"floor{os.getpid()}"
-    echo = subprocess.Popen([sys.executable, "-c", _ECHO_ZENOH, fleet], stdout=subprocess.PIPE, env=env)
+    echo = subprocess.Popen([sys.executable, "-c", _ECHO_ZENOH, fleet], stdout=subprocess.PIPE)
     try:
         echo.stdout.readline()
         got = threading.Event()
         with transport.open_session() as s:
-            sub = s.declare_subscriber(f"swarm/{fleet}/bench/pong", lambda _smp: got.set())
-            pub = s.declare_publisher(f"swarm/{fleet}/bench/ping")
+            root = keys.fleet_root(fleet)
+            sub = s.declare_subscriber(f"{root}/bench/pong", lambda _smp: got.set())
+            pub = s.declare_publisher(f"{root}/bench/ping")
             time.sleep(1.0)
             rtts = []
             for _ in range(rounds):
@@ -169,10 +164,11 @@ def bench_floor(rounds: int = 500) -> list[dict]:
     udp = subprocess.Popen([sys.executable, "-c", _ECHO_UDP], stdout=subprocess.PIPE)
     try:
         port = int(udp.stdout.readline())
-        mav = mavlink2.MAVLink(None, srcSystem=255)
-        packet = mav.set_position_target_local_ned_encode(
-            0, 1, 1, 8, 1479, 0, 0, 0, 1.0, 0.0, 0.0, 0, 0, 0, 0, 0
-        ).pack(mav)
+        # A body-frame velocity setpoint, as an agent sends it (MAV_FRAME_BODY_NED, velocity mask).
+        packet = codec.Packer(255, 0).message(
+            "SET_POSITION_TARGET_LOCAL_NED", target_system=1, target_component=1,
+            coordinate_frame=8, type_mask=1479, vx=1.0,
+        )
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.settimeout(1.0)
         rtts = []

@@ -29,7 +29,7 @@ BENCHMARKS = {
     "scale": "bench.bench_scale",
     "fidelity": "bench.bench_fidelity",
     "faults": "bench.bench_faults",
-    "quick": "bench.bench_quick",
+    "quick": "bench.quick",
 }
 
 

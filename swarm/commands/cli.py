@@ -46,11 +46,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"swarm: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     module_name, func_name, _ = SUBCOMMANDS[name]
-    if module_name.startswith("bench."):
-        # bench/ lives beside the packages (not installed); make it importable from the repo.
-        from pathlib import Path
-
-        sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     func = getattr(importlib.import_module(module_name), func_name)
     from swarm.errors import SwarmError
 

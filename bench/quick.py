@@ -1,5 +1,8 @@
 """Quick: a few-minute subset of every benchmark (`make bench`), one results file.
 
+Not a benchmark of its own: part of the runner (like bench/cli.py, which dispatches to the
+benchmarks' `main`), it calls the benchmarks' measurement functions with small sizes.
+
     transport  4 publishers x 50 Hz for 3 s; raw Zenoh and MAVLink round-trip floors
                (bench.bench_transport)
     design     per-agent design for 100 and 1,000 agents, the kernel method for 25 and 50,
@@ -27,11 +30,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from bench.bench_scale import stop_on_sigterm, write_rows  # noqa: E402
-from bench.common import RESULTS, emit  # noqa: E402
+from bench.common import RESULTS, emit, stop_on_sigterm, write_rows
 
 __all__ = ["main", "PARTS"]
 
@@ -68,8 +67,9 @@ def _scale() -> list[dict[str, Any]]:
 
 def _fidelity() -> list[dict[str, Any]]:
     from bench.bench_fidelity import bench_fidelity
+    from swarm.formation.scenario import bundled
 
-    return bench_fidelity(REPO / "scenarios" / "paper_square.toml", 50.0)
+    return bench_fidelity(bundled("paper_square.toml"), 50.0)
 
 
 PARTS: dict[str, Callable[[], list[dict[str, Any]]]] = {
