@@ -311,6 +311,9 @@ def test_every_channel_has_a_schema_and_every_payload_decodes(recording):
     info = summarize(recording.path)
     assert len(info.channels) == 4 * 4 + 5  # state, control, status, config per agent + 5
     for topic, ch in info.channels.items():
+        if "/viz/" in topic:  # the foxglove-sdk's typed messages
+            assert ch.schema_encoding == ch.message_encoding == "protobuf", topic
+            continue
         assert ch.schema_encoding == "jsonschema" and ch.message_encoding == "json", topic
         assert json.loads(ch.schema_data), topic
         kind = message_type_for_key(topic)
@@ -350,8 +353,8 @@ def test_metadata_holds_scenario_and_design(recording):
 
 
 @pytest.mark.slow
-def test_foxglove_channels_validate_against_the_official_schemas(recording):
-    from test_foxglove import validate_strictly
+def test_foxglove_channels_decode_with_the_sdk_schemas(recording):
+    from foxglove_client import decode_protobuf
 
     info = summarize(recording.path)
     scene, poses = keys.viz_scene(recording.fleet), keys.viz_poses(recording.fleet)
@@ -360,11 +363,14 @@ def test_foxglove_channels_validate_against_the_official_schemas(recording):
     assert info.channels[scene].count >= 10
     n = 0
     for rec in iter_records(recording.path, [scene, poses]):
-        msg = json.loads(rec.data)
-        validate_strictly(msg, info.channels[rec.topic].schema_name)
+        ch = info.channels[rec.topic]
+        msg = decode_protobuf(ch.schema_name, ch.schema_data, rec.data)
         if rec.topic == scene:
-            entity = msg["entities"][0]
-            assert len(entity["spheres"]) == 4 and len(entity["lines"][0]["points"]) == 10
+            ids = [e["id"] for e in msg["entities"]]
+            assert sum(i.startswith("vehicle/") for i in ids) == 4
+            assert sum(i.startswith("edge/") for i in ids) == 5
+        else:
+            assert len(msg["poses"]) == 4
         n += 1
     assert n == info.channels[scene].count + info.channels[poses].count
 

@@ -19,6 +19,7 @@ SUBCOMMANDS: dict[str, tuple[str, str, str]] = {
     "design": ("swarm.commands.design", "main", "validate a scenario and print the design"),
     "record": ("swarm.commands.record", "main", "record swarm/<fleet>/** to MCAP"),
     "replay": ("swarm.commands.replay", "main", "republish an MCAP onto Zenoh (or --verify it)"),
+    "view": ("swarm.commands.view", "main", "watch a fleet live in Foxglove (WebSocket server)"),
     "report": ("swarm.commands.report", "main", "metrics of a run (report.json)"),
     "plot": ("swarm.commands.plot", "main", "the paper's figure for a run"),
     "recover": ("swarm.commands.recover", "main", "rewrite a truncated MCAP into a valid one"),

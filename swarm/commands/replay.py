@@ -1,7 +1,8 @@
-"""`swarm replay FILE [--speed X] [--topics ...] [--fleet NEW] [--verify]`.
+"""`swarm replay FILE [--speed X] [--topics ...] [--fleet NEW] [--verify] [--view [PORT]]`.
 
 The front-end of swarm.recording.replay: republish a recording onto Zenoh at its original
-timing (divided by --speed), or --verify it by re-simulating every recorded control tick.
+timing (divided by --speed), or --verify it by re-simulating every recorded control tick, or
+(--view) stream it to a Foxglove WebSocket server instead of Zenoh (swarm.recording.live).
 """
 
 from __future__ import annotations
@@ -34,6 +35,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--wait", type=float, default=3.0, help="seconds to wait for a subscriber first"
     )
     parser.add_argument("--verify", action="store_true", help="re-simulate the control ticks")
+    parser.add_argument(
+        "--view",
+        nargs="?",
+        type=int,
+        const=8765,
+        metavar="PORT",
+        help="stream to a Foxglove WebSocket server on PORT (default 8765) instead of Zenoh",
+    )
+    parser.add_argument("--host", default="127.0.0.1", help="--view: address to serve on")
+    parser.add_argument(
+        "--linger", type=float, default=0.0, help="--view: keep serving this long after the end"
+    )
     parser.add_argument("--tolerance", type=float, default=1e-9, help="--verify: m/s")
     parser.add_argument(
         "--max-missing",
@@ -58,6 +71,8 @@ def main(argv: list[str]) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
+    if args.view is not None:
+        return _view(args, stop)
     with open_session(ZenohOptions.from_args(args)) as session:
         res = replay(
             session,
@@ -75,4 +90,25 @@ def main(argv: list[str]) -> int:
         f"{'' if res.matched else ', no subscriber matched'})",
         flush=True,
     )
+    return 0
+
+
+def _view(args: argparse.Namespace, stop: threading.Event) -> int:
+    from swarm.recording.live import LiveServer, stream_log
+
+    name = f"swarm replay {args.file.name}"
+    # A backlog deep enough that a viewer slower than --speed lags instead of losing messages.
+    with LiveServer(
+        host=args.host, port=args.view, name=name, time_capability=True, backlog=100_000
+    ) as server:
+        print(f"swarm replay: {args.file} on {server.url}", flush=True)
+        # --wait: how long to wait for a viewer subscribed to every channel before streaming
+        res = stream_log(server, args.file, speed=args.speed, stop=stop, wait_s=args.wait)
+        print(
+            f"streamed {res.published} messages: {res.span_s:.2f} s of recording in"
+            f" {res.wall_s:.2f} s{' (truncated file)' if res.truncated else ''}",
+            flush=True,
+        )
+        if args.linger > 0:
+            stop.wait(args.linger)  # a late viewer still gets the last message of each channel
     return 0

@@ -4,7 +4,10 @@ Layout of a run file:
 - one channel per Zenoh key expression (the topic is the key, e.g. swarm/f1/agent/3/state);
 - schema encoding "jsonschema" (msgspec's schema of the message Struct, named "swarm.<Type>"),
   message encoding "json", payload bytes exactly as they crossed the wire;
-- the Foxglove extras (swarm/<fleet>/viz/...) carry the official Foxglove schemas by exact name;
+- the Foxglove extras (swarm/<fleet>/viz/...) are the foxglove-sdk's typed messages: schema and
+  message encoding "protobuf", the SDK's schema by its exact name (e.g. foxglove.SceneUpdate).
+  Logs written before the SDK carry those channels as JSON with the JSON schemas; the readers
+  take either, and nothing but a Foxglove viewer reads the viz channels;
 - zstd chunks, closed at least every `chunk_flush_s` seconds (wall time), so a writer killed
   with SIGKILL loses at most about that much: every closed chunk is readable afterwards;
 - metadata records: "design" (written automatically with every DesignRecord, {"json": ...};
@@ -58,6 +61,8 @@ __all__ = [
     "FileSummary",
     "message_type_for_key",
     "schema_for_key",
+    "ChannelFormat",
+    "channel_format",
     "topic_matches",
     "iter_messages",
     "iter_records",
@@ -147,21 +152,40 @@ def _foxglove_name_for_key(key: str) -> str | None:
     return _FOXGLOVE_SCHEMAS.get(split[1]) if split else None
 
 
-def schema_for_key(key: str, schema_type: type | None = None) -> tuple[str, bytes]:
-    """(schema name, jsonschema bytes) of a channel.
+@dataclass(frozen=True)
+class ChannelFormat:
+    """How a channel is written: its schema (name, encoding, data) and message encoding."""
 
-    Known message keys get their Struct's schema, the viz keys the official Foxglove schema;
-    an unknown key gets the empty schema (any JSON), so every channel still has one.
+    schema_name: str
+    schema_encoding: str
+    schema_data: bytes
+    message_encoding: str
+
+
+def channel_format(key: str, schema_type: type | None = None) -> ChannelFormat:
+    """The format of a channel.
+
+    Known message keys get their Struct's JSON schema, the viz keys the foxglove-sdk's protobuf
+    schema; an unknown key gets the empty JSON schema (any JSON), so every channel has one.
     """
     kind = schema_type or message_type_for_key(key)
     if kind is not None:
-        return f"swarm.{kind.__name__}", json.dumps(json_schema(kind)).encode()
+        data = json.dumps(json_schema(kind)).encode()
+        return ChannelFormat(f"swarm.{kind.__name__}", SCHEMA_ENCODING, data, MESSAGE_ENCODING)
     fox = _foxglove_name_for_key(key)
     if fox is not None:
-        from swarm.recording.foxglove import schema_bytes
+        from swarm.recording.foxglove import SDK_TYPES
 
-        return fox, schema_bytes(fox)
-    return "swarm.Untyped", b'{"description": "JSON of a key outside the swarm layout"}'
+        schema = SDK_TYPES[fox].get_schema()
+        return ChannelFormat(schema.name, schema.encoding, bytes(schema.data), schema.encoding)
+    data = b'{"description": "JSON of a key outside the swarm layout"}'
+    return ChannelFormat("swarm.Untyped", SCHEMA_ENCODING, data, MESSAGE_ENCODING)
+
+
+def schema_for_key(key: str, schema_type: type | None = None) -> tuple[str, bytes]:
+    """(schema name, schema bytes) of a channel (see channel_format)."""
+    fmt = channel_format(key, schema_type)
+    return fmt.schema_name, fmt.schema_data
 
 
 def topic_matches(topic: str, patterns: Iterable[str]) -> bool:
@@ -236,14 +260,14 @@ class RunWriter:
         cid = self._channels.get(key)
         if cid is not None:
             return cid
-        name, data = schema_for_key(key, schema_type)
-        sid = self._schemas.get(name)
+        fmt = channel_format(key, schema_type)
+        sid = self._schemas.get(fmt.schema_name)
         if sid is None:
-            sid = self._schemas[name] = self._writer.register_schema(
-                name=name, encoding=SCHEMA_ENCODING, data=data
+            sid = self._schemas[fmt.schema_name] = self._writer.register_schema(
+                name=fmt.schema_name, encoding=fmt.schema_encoding, data=fmt.schema_data
             )
         cid = self._channels[key] = self._writer.register_channel(
-            topic=key, message_encoding=MESSAGE_ENCODING, schema_id=sid
+            topic=key, message_encoding=fmt.message_encoding, schema_id=sid
         )
         self._seq[cid] = 0
         split = _split(key)

@@ -8,7 +8,9 @@ does the rest:
 - missing sequence numbers are counted per topic (the `seq` field of states and control
   reports): printed in the summary at exit and stored as metadata "recorder_summary";
 - a DesignRecord becomes metadata "design" too (RunWriter does that), and is kept to draw the
-  formation's edges in the Foxglove extras derived from the truth (swarm/foxglove.py);
+  formation's edges in the Foxglove extras derived from the truth (swarm/recording/foxglove.py:
+  the foxglove-sdk's typed SceneUpdate and PosesInFrame; statuses, control reports and fleet
+  commands mark holding and lost agents and draw the commanded velocities there);
 - `--scenario FILE` adds metadata "scenario" with the TOML text.
 Every sample is recorded as it came, garbage too: a payload the recorder cannot read (not
 JSON, nested too deep, a stamp outside MCAP's range, a design or truth that does not decode)
@@ -351,6 +353,8 @@ class Recorder:
                 bad = True
             else:
                 self._write_viz(writer, key, truth, recv_ns)
+        else:
+            self._viz.observe(kind_type, payload, recv_ns)
         if bad:
             self._undecodable[key] = self._undecodable.get(key, 0) + 1
 
@@ -359,12 +363,12 @@ class Recorder:
         if fleet != self._viz.fleet:
             self._viz.fleet = fleet
         try:
-            extras = self._viz.from_truth(truth)
+            extras = self._viz.from_truth(truth, recv_ns)
         except (ValueError, TypeError, ArithmeticError):
             # A well-typed but odd frame (e.g. vectors of different lengths) the drawing
             # cannot use: the frame itself is recorded, only its extras are skipped.
             self._viz_skipped += 1
             return
-        for viz_key, viz_payload in extras:
-            writer.write(viz_key, viz_payload, recv_ns, truth.stamp_ns)
+        for viz_key, viz_msg in extras:
+            writer.write(viz_key, viz_msg.encode(), recv_ns, truth.stamp_ns)
 

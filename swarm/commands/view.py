@@ -1,0 +1,83 @@
+"""`swarm view --fleet F [--port 8765] [--host 127.0.0.1]`: watch a fleet live in Foxglove.
+
+Subscribes to swarm/<fleet>/** and serves every channel, with the recording's schemas, and the
+3D scene drawn from them (swarm.recording.live) on a Foxglove WebSocket server. Open Foxglove
+(or Lichtblick), "Open connection", Foxglove WebSocket, ws://HOST:PORT; config/foxglove/
+layout.json arranges the 3D, plot and state panels. Runs until SIGINT/SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import queue
+import signal
+import threading
+import time
+
+import zenoh
+
+from swarm.net import keys
+from swarm.net.transport import ZenohOptions, add_zenoh_args, declare_alive, open_session
+from swarm.recording.live import DEFAULT_PORT, LiveFeed, LiveServer
+
+__all__ = ["build_parser", "main", "add_view_args"]
+
+_STOP = object()
+
+
+def add_view_args(parser: argparse.ArgumentParser) -> None:
+    """--port/--host of the live view (shared with nothing else: `--view` elsewhere is one flag)."""
+    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="WebSocket port (0: any)")
+    parser.add_argument("--host", default="127.0.0.1", help="address to serve on")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="swarm view", description=__doc__.split("\n")[0])
+    parser.add_argument("--fleet", required=True)
+    add_view_args(parser)
+    parser.add_argument(
+        "--scene-rate", type=float, default=20.0, help="3D scene updates per second (0: none)"
+    )
+    add_zenoh_args(parser)
+    return parser
+
+
+def main(argv: list[str]) -> int:
+    """`swarm view --fleet F [--port 8765] [--host 127.0.0.1] [zenoh args]`"""
+    args = build_parser().parse_args(argv)
+    fleet = keys.validate_fleet(args.fleet)
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    samples: queue.SimpleQueue = queue.SimpleQueue()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        # Only stamp and enqueue: never block inside the Zenoh runtime.
+        if sample.kind == zenoh.SampleKind.PUT:
+            samples.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+
+    with LiveServer(host=args.host, port=args.port, name=f"swarm {fleet}") as server:
+        feed = LiveFeed(server, fleet, scene_hz=args.scene_rate)
+
+        def pump() -> None:
+            while True:
+                item = samples.get()
+                if item is _STOP:
+                    return
+                feed.feed(*item)
+
+        worker = threading.Thread(target=pump, name="live-feed", daemon=True)
+        worker.start()
+        with open_session(ZenohOptions.from_args(args)) as session:
+            sub = session.declare_subscriber(keys.fleet_all(fleet), on_sample)
+            token = declare_alive(session, fleet, "viewer", os.getpid())
+            print(f"swarm view: {keys.fleet_all(fleet)} on {server.url}", flush=True)
+            while not stop.wait(0.2):
+                pass
+            token.undeclare()
+            sub.undeclare()
+        samples.put(_STOP)
+        worker.join(5)
+        print(f"swarm view: served {feed.samples} samples", flush=True)
+    return 0
