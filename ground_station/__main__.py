@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from ground_station.app import COMMANDS, EXIT_INTERRUPTED, SCENARIO_REQUIRED, GroundOptions, execute
+from ground_station.app import COMMANDS, EXIT_INTERRUPTED, SCENARIO_REQUIRED, GroundOptions, run
 from ground_station.results import EXIT_CODES_HELP, EXIT_USAGE, exit_code_of
 from ground_station.station import DEFAULT_RETRIES, DEFAULT_TIMEOUT_S
 from swarm.errors import SwarmError
@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"swarm-ground: {exc}", file=sys.stderr)
         return EXIT_USAGE
     try:
-        return execute(opts)
+        return run(opts)
     except SwarmError as exc:
         print(f"swarm-ground: {exc}", file=sys.stderr)
         return exit_code_of(exc)

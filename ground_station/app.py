@@ -1,5 +1,6 @@
 """The ground station's commands as typed functions: upload, takeoff, start, hold, resume, stop,
-land, monitor, run. `__main__` only parses arguments into `GroundOptions` and calls `execute`.
+land, monitor, run. `run(options) -> int` is the typed entry; `__main__` only parses
+arguments into `GroundOptions` and calls it.
 
 Run flow (`run`): validate and design the scenario (nothing is sent before it passes) ->
 check the fleet (every scenario agent alive by liveliness; extras reported) -> publish the
@@ -29,6 +30,7 @@ from typing import IO
 
 from ground_station.mission import Mission, prepare_mission
 from ground_station.monitor import Monitor, Screen
+from ground_station.rejoin import Rejoiner
 from ground_station.results import (
     EXIT_AGENTS,
     EXIT_OK,
@@ -45,7 +47,6 @@ from ground_station.station import (
     DEFAULT_RETRIES,
     DEFAULT_TIMEOUT_S,
     GroundStation,
-    Rejoiner,
 )
 from swarm.clock import NS_PER_S
 from swarm.messages import AgentConfig
@@ -57,7 +58,7 @@ __all__ = [
     "GroundOptions",
     "Interrupted",
     "NotConfigured",
-    "execute",
+    "run",
     "upload_mission",
     "start_mission",
     "check_fleet",
@@ -261,14 +262,15 @@ def _install_signals(stop: threading.Event) -> Callable[[], None]:
     return restore
 
 
-def execute(
-    opts: GroundOptions,
+def run(
+    options: GroundOptions,
     *,
     out: IO[str] | None = None,
     err: IO[str] | None = None,
     mission: Mission | None = None,
 ) -> int:
     """Run one command; returns the exit code or raises a SwarmError (see results.exit_code_of)."""
+    opts = options
     io = _Out(out or sys.stdout, err or sys.stderr)
     if opts.command not in COMMANDS:
         raise GroundError(f"unknown command {opts.command!r}")
@@ -314,7 +316,7 @@ def _dispatch(station: GroundStation, opts: GroundOptions, mission: Mission | No
             return _monitor(station, opts, mission, io)
         case "run":
             assert mission is not None
-            return _run(station, opts, mission, io)
+            return _run_mission(station, opts, mission, io)
     return _fleet_command(station, opts, mission, io)
 
 
@@ -396,7 +398,7 @@ def _rejoiner_for_running_fleet(
     return rejoiner
 
 
-def _run(station: GroundStation, opts: GroundOptions, mission: Mission, io: _Out) -> int:
+def _run_mission(station: GroundStation, opts: GroundOptions, mission: Mission, io: _Out) -> int:
     duration_s = opts.duration_s if opts.duration_s is not None else mission.duration_s
     ids = mission.agent_ids
     rejoiner = Rejoiner(

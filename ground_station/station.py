@@ -1,4 +1,4 @@
-"""The ground station's Zenoh side: agents by liveliness, uploads, fleet commands, rejoin.
+"""The ground station's Zenoh side: agents by liveliness, uploads, fleet commands.
 
 `GroundStation` holds one session's worth of ground-station I/O: its own liveliness token
 (role "ground"), the watchers of the agents and recorders, the agents' status cache and the
@@ -6,12 +6,8 @@ design publisher. Every blocking call takes a timeout and returns a per-agent re
 (results.UploadReport / results.CommandReport); nothing here raises on a refusal except the
 `require_*` helpers, which turn a bad table into the matching GroundError.
 
-`Rejoiner` watches for agents that come back (a new liveliness token after a crash or a hang
-past the lease) or that report "error" mid-mission (their vehicle failed safe), and brings them
-into the mission without operator action: upload its configuration again if it lacks it, take
-it off, wait until it is ready, start it with the mission's t0 (and hold it if the fleet is
-holding). An agent that is back with the mission already running (same t0 and configuration)
-is left alone.
+Agents that come back or fail mid-mission are brought back by ground_station.rejoin.Rejoiner,
+which drives a GroundStation.
 
 Threads: Zenoh callbacks only append to queues (transport.Inbox / LatestCache ring channels);
 everything is polled from the caller's thread. Uploads to several agents run in a small thread
@@ -20,19 +16,17 @@ pool (queries are independent), which keeps one slow agent from delaying the oth
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 import time
 import uuid
 from collections import Counter
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
-from dataclasses import dataclass, field
 from typing import Any
 
 import msgspec
-import zenoh
 
 from ground_station.results import (
     CommandNotAcked,
@@ -44,16 +38,15 @@ from ground_station.results import (
     UploadResult,
     id_list,
 )
-from swarm.clock import NS_PER_S, Clock, WallClock
+from swarm.clock import Clock, WallClock
 from swarm.errors import NoAgentError, TransportError
 from swarm.messages import AgentConfig, AgentStatus, DesignRecord, FleetCommand
 from swarm.net import keys, transport
 
 __all__ = [
     "GroundStation",
-    "Rejoiner",
-    "RejoinTask",
     "AIRBORNE_STATES",
+    "IN_MISSION_STATES",
     "DEFAULT_TIMEOUT_S",
     "DEFAULT_RETRIES",
 ]
@@ -81,7 +74,7 @@ class GroundStation:
 
     def __init__(
         self,
-        session: zenoh.Session,
+        session: Any,  # an open zenoh.Session (transport.open_session)
         fleet: str,
         *,
         timeout_s: float = DEFAULT_TIMEOUT_S,
@@ -96,45 +89,43 @@ class GroundStation:
         self.clock = clock or WallClock()
         self.ident = ident or f"{os.getpid()}-{uuid.uuid4().hex[:4]}"
         self.drops = transport.DropCounter()
-        self._closers: list[Callable[[], None]] = []
-        self._token = transport.declare_alive(session, fleet, "ground", self.ident)
-        self._closers.append(self._token.undeclare)
-        self.agents = transport.LivelinessWatcher(session, fleet, "agent")
-        self._closers.append(self.agents.close)
-        self.recorders = transport.LivelinessWatcher(session, fleet, "recorder")
-        self._closers.append(self.recorders.close)
-        self.grounds = transport.LivelinessWatcher(session, fleet, "ground")
-        self._closers.append(self.grounds.close)
-        self._status = transport.LatestCache(
-            session, keys.all_agent_status(fleet), AgentStatus, self.drops
-        )
-        self._closers.append(self._status.close)
-        self._design_pub = transport.ReliablePublisher(session, keys.ground_design(fleet))
-        self._closers.append(self._design_pub.close)
+        # Everything declared on the session, released in reverse order by close().
+        with contextlib.ExitStack() as endpoints:
+            keep = endpoints.enter_context
+            self._token = keep(transport.declare_alive(session, fleet, "ground", self.ident))
+            self.agents = keep(transport.LivelinessWatcher(session, fleet, "agent"))
+            self.recorders = keep(transport.LivelinessWatcher(session, fleet, "recorder"))
+            self.grounds = keep(transport.LivelinessWatcher(session, fleet, "ground"))
+            self._status = keep(
+                transport.LatestCache(session, keys.all_agent_status(fleet), AgentStatus, self.drops)
+            )
+            self._design_pub = keep(transport.ReliablePublisher(session, keys.ground_design(fleet)))
+            self._endpoints = endpoints.pop_all()  # constructed: keep them open
         self.design: DesignRecord | None = None
         self.design_published_ns: int | None = None
         self.stop_event = threading.Event()
 
     @classmethod
-    @contextmanager
+    @contextlib.contextmanager
     def open(
         cls, fleet: str, opts: transport.ZenohOptions | None = None, **kwargs: Any
-    ) -> Any:
+    ) -> Iterator[GroundStation]:
         """Open a session, run a ground station on it, close both (even on error)."""
-        with transport.open_session(opts) as session:
-            station = cls(session, fleet, **kwargs)
-            try:
-                yield station
-            finally:
-                station.close()
+        with transport.open_session(opts) as session, cls(session, fleet, **kwargs) as station:
+            yield station
 
     def close(self) -> None:
-        for closer in reversed(self._closers):
-            try:
-                closer()
-            except Exception:  # a half-closed session must not hide the original error
-                pass
-        self._closers.clear()
+        """Undeclare everything (idempotent)."""
+        try:
+            self._endpoints.close()
+        except Exception:  # a half-closed session must not hide the original error
+            pass
+
+    def __enter__(self) -> GroundStation:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     # --- agents ----------------------------------------------------------------------------
 
@@ -388,281 +379,3 @@ class GroundStation:
                 on_tick()
             self.stop_event.wait(0.05)
 
-
-# --- rejoin ----------------------------------------------------------------------------------
-
-COMEBACK_SETTLE_S = 1.5  # after a new token: a resumed agent may say "running" a tick or two
-ERROR_GRACE_S = 2.0  # an agent in error that knows the mission first gets to recover itself
-STATUS_FRESH_S = 2.0  # statuses come at 2 Hz
-RETRY_AFTER_S = 3.0
-
-
-@dataclass
-class RejoinTask:
-    agent_id: int
-    phase: str = "upload"  # [settle ->] upload -> wait_ready -> done | failed
-    since_ns: int = 0
-    deadline: float = 0.0
-    started: float = field(default_factory=time.monotonic)
-    why: str = ""  # comeback | waiting_config | error
-
-
-class Rejoiner:
-    """Brings back agents that restart, resume or fail during a mission (on by default;
-    --no-rejoin).
-
-    Stage of the mission decides how far a returning agent is taken: "configured" (upload
-    only), "airborne" (upload + takeoff), "started" (upload + takeoff + start with the
-    mission t0, then hold if the rest of the fleet is holding).
-
-    Triggers: a new liveliness token (the agent's status is awaited up to settle_s, unless it
-    asks for a configuration: one that is already running the mission with the same t0 and
-    configuration is left alone); a
-    scenario agent that still waits for a configuration well after its ack; and, once the
-    mission has started, a scenario agent alive and in "error" (its vehicle failed safe). An
-    agent in error that reports the mission's t0 and configuration recovers by itself (see
-    agent_proc.agent), so it gets error_grace_s first. The upload is skipped when the agent
-    already has the mission's configuration.
-    """
-
-    def __init__(
-        self,
-        station: GroundStation,
-        configs: dict[int, AgentConfig],
-        *,
-        enabled: bool = True,
-        ready_timeout_s: float = 60.0,
-        log: Callable[[str], None] = lambda _line: None,
-        settle_s: float = COMEBACK_SETTLE_S,
-        error_grace_s: float = ERROR_GRACE_S,
-    ) -> None:
-        self.station = station
-        self.configs = dict(configs)
-        self.enabled = enabled
-        self.ready_timeout_s = ready_timeout_s
-        self.log = log
-        self.settle_s = settle_s
-        self.error_grace_s = error_grace_s
-        self.stage = "none"
-        self.t0_ns: int | None = None
-        self.tasks: dict[int, RejoinTask] = {}
-        self.acked_ns: dict[int, int] = {}
-        self.rejoined: dict[int, int] = {}  # agent id -> times it was brought back
-        self.events: list[str] = []  # the last 50, oldest first
-        self._fresh: list[str] = []
-        self._retry_after: dict[int, float] = {}
-        self._error_since: dict[int, float] = {}  # monotonic, first "error" status of a streak
-
-    def note_uploaded(self, report: UploadReport) -> None:
-        now = self.station.clock.now_ns()
-        for row in report.results:
-            if row.ok:
-                self.acked_ns[row.agent_id] = now
-
-    def _say(self, text: str) -> None:
-        self.events.append(text)
-        del self.events[:-50]
-        self._fresh.append(text)
-        self.log(text)
-
-    def drain_events(self) -> list[str]:
-        """Events since the previous call (for the monitor)."""
-        out, self._fresh = self._fresh, []
-        return out
-
-    def in_mission(self, status: AgentStatus) -> bool:
-        """Is the agent flying this mission now (same t0, same configuration)?"""
-        cfg = self.configs.get(status.agent_id)
-        return (
-            self.stage == "started"
-            and self.t0_ns is not None
-            and cfg is not None
-            and status.state in IN_MISSION_STATES
-            and status.mission_t0_ns == self.t0_ns
-            and status.config_id == cfg.config_id
-        )
-
-    def step(self) -> None:
-        """One non-blocking pass (uploads and command acks take milliseconds)."""
-        joined: dict[int, int] = {}
-        for ident, is_alive, event_ns in self.station.agents.events():
-            try:
-                aid = int(ident)
-            except ValueError:
-                continue
-            if aid not in self.configs:
-                continue
-            if is_alive:
-                # Tokens seen before our upload are the initial fleet, not a comeback.
-                if event_ns > self.acked_ns.get(aid, event_ns):
-                    joined[aid] = event_ns
-            else:
-                self._say(f"agent {aid} lost (liveliness)")
-                self.tasks.pop(aid, None)
-                joined.pop(aid, None)
-                self._error_since.pop(aid, None)
-        if not self.enabled or self.stage == "none":
-            return
-        statuses = self.station.statuses()
-        now_ns = self.station.clock.now_ns()
-        for aid, event_ns in joined.items():
-            if aid not in self.tasks:
-                self._say(f"agent {aid} is back (liveliness): checking its status")
-                self.tasks[aid] = RejoinTask(
-                    aid, "settle", since_ns=event_ns, deadline=time.monotonic() + self.settle_s,
-                    why="comeback",
-                )
-        # Fallback to liveliness: a scenario agent that still waits for a configuration well
-        # after its ack (a restart whose token change we did not see).
-        for aid, (status, _recv) in statuses.items():
-            if (
-                aid in self.configs
-                and aid not in self.tasks
-                and status.state == "waiting_config"
-                and status.stamp_ns > self.acked_ns.get(aid, now_ns) + 2 * NS_PER_S
-                and time.monotonic() >= self._retry_after.get(aid, 0.0)
-            ):
-                self._say(f"agent {aid} waits for a configuration: re-uploading it")
-                self.tasks[aid] = RejoinTask(aid, why="waiting_config")
-        self._errors_mid_mission(statuses)
-        for aid in list(self.tasks):
-            self._advance(self.tasks[aid], statuses)
-
-    def _errors_mid_mission(self, statuses: dict[int, tuple[AgentStatus, int]]) -> None:
-        """Scenario agents alive and in "error" once the mission has started."""
-        if self.stage != "started" or self.t0_ns is None:
-            return
-        alive: set[int] | None = None
-        wall_ns = time.time_ns()  # receive times are wall-clock (transport.LatestCache)
-        for aid, (status, recv_ns) in statuses.items():
-            if aid not in self.configs:
-                continue
-            if status.state != "error":
-                self._error_since.pop(aid, None)
-                continue
-            if aid in self.tasks or wall_ns - recv_ns > STATUS_FRESH_S * NS_PER_S:
-                continue
-            now = time.monotonic()
-            since = self._error_since.setdefault(aid, now)
-            if now < self._retry_after.get(aid, 0.0):
-                continue
-            knows = (
-                status.mission_t0_ns == self.t0_ns
-                and status.config_id == self.configs[aid].config_id
-            )
-            if knows and now - since < self.error_grace_s:
-                continue  # it goes back into the mission by itself
-            if alive is None:
-                alive = self.station.alive_agents()
-            if aid not in alive:
-                continue  # a comeback will be seen by liveliness
-            self._say(
-                f"agent {aid} in error mid-mission ({status.last_error or 'no reason given'}):"
-                " bringing it back"
-            )
-            self.tasks[aid] = RejoinTask(aid, since_ns=status.stamp_ns, why="error")
-
-    def _fail(self, task: RejoinTask, why: str) -> None:
-        task.phase = "failed"
-        self._say(f"rejoin of agent {task.agent_id} failed: {why}")
-        self._retry_after[task.agent_id] = time.monotonic() + RETRY_AFTER_S
-        self.tasks.pop(task.agent_id, None)
-
-    def _back_by_itself(self, task: RejoinTask, status: AgentStatus) -> None:
-        elapsed = time.monotonic() - task.started
-        self._finish(
-            task,
-            f"agent {task.agent_id} rejoined the mission (same t0): already {status.state}"
-            f" after {elapsed:.1f} s",
-        )
-
-    def _advance(self, task: RejoinTask, statuses: dict[int, tuple[AgentStatus, int]]) -> None:
-        st = self.station
-        aid = task.agent_id
-        cfg = self.configs[aid]
-        entry = statuses.get(aid)
-        status = entry[0] if entry is not None else None
-        if status is not None and status.stamp_ns < task.since_ns:
-            status = None  # from before the comeback / the failure: says nothing now
-        if task.phase == "settle":
-            # A new process asks for its configuration at once; any other state may be a
-            # resumed agent's last tick before it notices its vehicle: let it settle.
-            fresh_start = status is not None and status.state == "waiting_config"
-            if time.monotonic() < task.deadline and not fresh_start:
-                return
-            if status is not None and self.in_mission(status):
-                self._back_by_itself(task, status)
-                return
-            task.phase = "upload"
-        if task.phase == "upload":
-            note = "it has the configuration"
-            if status is None or status.config_id != cfg.config_id:
-                report = st.upload({aid: cfg})
-                row = report.results[0]
-                if not row.ok:
-                    self._fail(task, row.sentence())
-                    return
-                self.note_uploaded(report)
-                note = f"{row.round_trip_ms:.1f} ms"
-            if self.stage == "configured":
-                self._finish(task, f"agent {aid} reconfigured ({note})")
-                return
-            if status is not None and status.state in IN_MISSION_STATES:
-                self._start(task, statuses)  # flying already: a takeoff would be refused
-                return
-            takeoff = st.command("takeoff", [aid])
-            if not takeoff.ok:
-                latest = st.statuses().get(aid)
-                if latest is not None and self.in_mission(latest[0]):
-                    self._back_by_itself(task, latest[0])  # it recovered meanwhile
-                    return
-                self._fail(task, takeoff.reason())
-                return
-            task.phase = "wait_ready"
-            # Statuses stamped after the agent's ack show what the takeoff did.
-            acked = [r.stamp_ns for r in takeoff.results if r.stamp_ns]
-            task.since_ns = max([takeoff.issued_ns, *acked])
-            task.deadline = time.monotonic() + self.ready_timeout_s
-            return
-        if task.phase == "wait_ready":
-            if status is not None:
-                if status.state == "error":
-                    self._fail(task, f"agent {aid} error: {status.last_error}")
-                    return
-                if status.state in AIRBORNE_STATES:
-                    self._start(task, statuses)
-                    return
-            if time.monotonic() > task.deadline:
-                state = entry[0].state if entry is not None else "no status"
-                self._fail(task, f"not ready after {self.ready_timeout_s:g} s ({state})")
-
-    def _start(self, task: RejoinTask, statuses: dict[int, tuple[AgentStatus, int]]) -> None:
-        st = self.station
-        aid = task.agent_id
-        if self.stage != "started" or self.t0_ns is None:
-            self._finish(task, f"agent {aid} reconfigured and airborne")
-            return
-        start = st.command("start", [aid], t0_ns=self.t0_ns)
-        if not start.ok:
-            self._fail(task, start.reason())
-            return
-        # Held by command, not holding for a stale neighbour (the rejoining agent's neighbours
-        # hold because of it: a hold inferred from that would keep it held for good).
-        others = [s.commanded_hold for a, (s, _) in statuses.items() if a != aid and a in self.configs]
-        if others and sum(others) * 2 > len(others):
-            hold = st.command("hold", [aid])
-            if not hold.ok:
-                self._fail(task, hold.reason())
-                return
-        elapsed = time.monotonic() - task.started
-        self._finish(task, f"agent {aid} rejoined the mission (same t0) in {elapsed:.1f} s")
-
-    def _finish(self, task: RejoinTask, text: str) -> None:
-        task.phase = "done"
-        self.rejoined[task.agent_id] = self.rejoined.get(task.agent_id, 0) + 1
-        self.tasks.pop(task.agent_id, None)
-        self._error_since.pop(task.agent_id, None)
-        self._say(text)
-
-    def busy(self) -> set[int]:
-        return set(self.tasks)

@@ -16,9 +16,6 @@ from ground_station.monitor import (
     CLEAR_SCREEN,
     HOME,
     Screen,
-    angular_velocity,
-    build_snapshot,
-    geodetic_to_local_ned,
     progress_bar,
     render_screen,
     summary_line,
@@ -40,6 +37,7 @@ from ground_station.results import (
     format_table,
     match_fleet,
 )
+from ground_station.snapshot import angular_velocity, build_snapshot, geodetic_to_local_ned
 from swarm.errors import (
     DesignError,
     NoAgentError,
@@ -48,6 +46,7 @@ from swarm.errors import (
     ScenarioError,
     TransportError,
 )
+from swarm.geo import Geodetic, ned_scales, ned_to_geodetic
 from swarm.messages import (
     AgentState,
     AgentStatus,
@@ -180,7 +179,7 @@ def test_angular_velocity_3d_least_squares() -> None:
 
 def test_geodetic_to_local_ned_flat_earth() -> None:
     lat0, lon0 = 52.0, 6.0
-    dlat = 15.0 / 6_371_000.0 * 180 / math.pi
+    dlat = 15.0 / ned_scales(lat0, 10.0)[0]  # WGS84 (swarm.geo), as the plant and the agents
     ned = geodetic_to_local_ned(
         np.array([lat0, lat0 + dlat, lat0]), np.array([lon0, lon0, lon0]), np.array([10, 10, 12])
     )
@@ -313,16 +312,16 @@ def test_build_snapshot_agents_edges_formation() -> None:
 
 def test_snapshot_without_scenario_uses_states_and_ratio() -> None:
     now = 50 * S
-    lat0, lon0 = 52.0, 6.0
-    m_per_deg = 6_371_000.0 * math.pi / 180
+    origin = Geodetic(52.0, 6.0, 10.0)  # WGS84 (swarm.geo), as the plant and the agents
     p = _square(10.0)
     r = p - p.mean(axis=0)
     v = -0.3 * np.stack([-r[:, 1], r[:, 0]], axis=1)
+    points = ned_to_geodetic(origin, [[n, e, 0.0] for n, e in p])
     states = {
         i + 1: (
             AgentState(
-                agent_id=i + 1, seq=1, stamp_ns=now, lat_deg=lat0 + p[i, 0] / m_per_deg,
-                lon_deg=lon0 + p[i, 1] / (m_per_deg * math.cos(math.radians(lat0))),
+                agent_id=i + 1, seq=1, stamp_ns=now, lat_deg=float(points.lat_deg[i]),
+                lon_deg=float(points.lon_deg[i]),
                 alt_m=10.0, velocity_ned_m_s=[*v[i], 0.0], yaw_rad=0.0,
             ),
             now,
@@ -521,7 +520,7 @@ def test_non_rigid_scenario_exit_2(tmp_path, capsys: pytest.CaptureFixture[str])
     assert "not infinitesimally rigid" in capsys.readouterr().err
 
 
-# --- rejoin decisions (ground_station.station.Rejoiner) on a scripted station ------------------
+# --- rejoin decisions (ground_station.rejoin.Rejoiner) on a scripted station ------------------
 
 
 class _Watcher:
@@ -589,7 +588,7 @@ def _rejoiner(**kw):
     import time
 
     from ground_station.mission import prepare_mission
-    from ground_station.station import Rejoiner
+    from ground_station.rejoin import Rejoiner
 
     mission = prepare_mission(REPO / "scenarios" / "paper_square.toml", "f")
     st = _Station()

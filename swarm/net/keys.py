@@ -34,9 +34,13 @@ __all__ = [
     "all_agent_acks",
     "all_agent_status",
     "all_agent_controls",
+    "agent_all",
     "fleet_cmd",
     "ground_design",
+    "ground_all",
     "plant_truth",
+    "plant_all",
+    "viz_any_fleet",
     "viz_scene",
     "viz_poses",
     "alive",
@@ -119,6 +123,26 @@ def ground_design(fleet: str) -> str:
 
 def plant_truth(fleet: str) -> str:
     return f"{fleet_root(fleet)}/plant/truth"
+
+
+def ground_all(fleet: str) -> str:
+    """Everything the ground station publishes (the design, ...)."""
+    return f"{fleet_root(fleet)}/ground/**"
+
+
+def plant_all(fleet: str) -> str:
+    """Everything the plant publishes (the truth, ...)."""
+    return f"{fleet_root(fleet)}/plant/**"
+
+
+def agent_all(fleet: str, agent_id: int | str) -> str:
+    """Everything agent <id> publishes (state, control, status, ack, config/active)."""
+    return f"{_agent(fleet, agent_id)}/**"
+
+
+def viz_any_fleet() -> str:
+    """The Foxglove extras of every fleet in a recording (swarm/*/viz/**)."""
+    return f"{ROOT}/*/viz/**"
 
 
 def viz_scene(fleet: str) -> str:

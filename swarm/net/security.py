@@ -104,16 +104,15 @@ def _rule(rule_id: str, flow: str, messages: list[str], key_exprs: list[str]) ->
 
 def access_control(fleet: str, n_agents: int) -> dict[str, Any]:
     """The `access_control` section of the router config (Zenoh 1.10 schema)."""
-    root = keys.fleet_root(fleet)
     everyone = identities(n_agents)
     rules = [
-        _rule("read-subscribe", "ingress", _READ_INGRESS, [f"{root}/**"]),
-        _rule("read-deliver", "egress", _READ_EGRESS, [f"{root}/**"]),
-        _rule("ground-put", "ingress", ["put", "delete"], [keys.fleet_cmd(fleet), f"{root}/ground/**"]),
+        _rule("read-subscribe", "ingress", _READ_INGRESS, [keys.fleet_all(fleet)]),
+        _rule("read-deliver", "egress", _READ_EGRESS, [keys.fleet_all(fleet)]),
+        _rule("ground-put", "ingress", ["put", "delete"], [keys.fleet_cmd(fleet), keys.ground_all(fleet)]),
         _rule("ground-query", "ingress", ["query"], [keys.agent_config(fleet, "*")]),
         _rule("ground-replies", "egress", ["reply"], [keys.agent_config(fleet, "*")]),
         _rule("ground-token", "ingress", ["liveliness_token"], [keys.alive_role(fleet, "ground")]),
-        _rule("plant-put", "ingress", ["put", "delete"], [f"{root}/plant/**"]),
+        _rule("plant-put", "ingress", ["put", "delete"], [keys.plant_all(fleet)]),
         _rule("plant-token", "ingress", ["liveliness_token"], [keys.alive_role(fleet, "plant")]),
         _rule(
             "recorder-token", "ingress", ["liveliness_token"], [keys.alive_role(fleet, "recorder")]
@@ -135,9 +134,8 @@ def access_control(fleet: str, n_agents: int) -> dict[str, Any]:
     ]
     for i in range(1, n_agents + 1):
         name = agent_identity(i)
-        own = f"{root}/agent/{i}"
         rules += [
-            _rule(f"{name}-put", "ingress", ["put", "delete"], [f"{own}/**"]),
+            _rule(f"{name}-put", "ingress", ["put", "delete"], [keys.agent_all(fleet, i)]),
             _rule(f"{name}-serve", "ingress", ["declare_queryable", "reply"], [keys.agent_config(fleet, i)]),
             _rule(f"{name}-token", "ingress", ["liveliness_token"], [keys.alive(fleet, "agent", i)]),
         ]

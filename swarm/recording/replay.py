@@ -59,7 +59,7 @@ __all__ = [
     "VIZ_PATTERN",
 ]
 
-VIZ_PATTERN = "swarm/*/viz/**"
+VIZ_PATTERN = keys.viz_any_fleet()
 
 
 @dataclass
