@@ -8,7 +8,6 @@ import json
 import os
 import signal
 import socket
-import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -20,6 +19,7 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink: signing needs MAVLi
 from pymavlink import mavutil  # noqa: E402
 
 from sitl_plant.plant import READY_TAG, STATUS_TAG  # noqa: E402
+from swarm import process  # noqa: E402
 
 __all__ = ["PlantProcess", "MavClient", "tagged_lines", "udp_ports_free", "free_udp_base"]
 
@@ -70,22 +70,13 @@ class PlantProcess:
         self.args = list(args)
         self.log_path = Path(log_path)
         self.env = env
-        self.proc: subprocess.Popen | None = None
+        self.proc: process.Child | None = None
         self.ready: dict[str, Any] = {}
 
     def start(self, timeout_s: float = 30.0) -> PlantProcess:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        if self.env:
-            env.update(self.env)
-        with open(self.log_path, "wb") as log:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "sitl_plant", *self.args],
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL,
-                env=env,
-                start_new_session=True,
-            )
+        self.proc = process.start(
+            [sys.executable, "-m", "sitl_plant", *self.args], name="plant", log=self.log_path, env=self.env
+        )
         self.ready = self._wait(lambda: (tagged_lines(self.log(), READY_TAG) or [None])[0], timeout_s, "PLANT_READY")
         return self
 
@@ -107,7 +98,8 @@ class PlantProcess:
         """A fresh PLANT_STATUS (asked with SIGUSR1)."""
         before = len(tagged_lines(self.log(), STATUS_TAG))
         assert self.proc is not None
-        os.kill(self.proc.pid, signal.SIGUSR1)
+        if not self.proc.signal(signal.SIGUSR1):
+            raise RuntimeError(f"plant exited ({self.proc.returncode}) before PLANT_STATUS:\n{self.log()[-3000:]}")
 
         def fresh() -> dict[str, Any] | None:
             lines = tagged_lines(self.log(), STATUS_TAG)
@@ -125,23 +117,9 @@ class PlantProcess:
             status = self.status()
         return status
 
-    def stop(self, timeout_s: float = 5.0) -> int | None:
-        if self.proc is None:
-            return None
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                try:
-                    os.killpg(self.proc.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                self.proc.wait(5)
-        return self.proc.returncode
+    def stop(self, grace_s: float = process.DEFAULT_GRACE_S) -> int | None:
+        """CONT + TERM to the plant's group, KILL after grace_s; its exit code."""
+        return None if self.proc is None else self.proc.stop(grace_s)
 
     def __enter__(self) -> PlantProcess:
         return self.start()

@@ -1,6 +1,6 @@
 """A real multi-process fleet for tests: the SITL plant, n agent processes, and a ground side.
 
-    with FleetHarness(procs, scenario=path) as run:       # procs: conftest's Procs fixture
+    with FleetHarness(procs, scenario=path) as run:       # procs: the procs fixture (support.Procs)
         run.start_plant(); run.start_agents()
         run.wait_state("waiting_config")
         run.upload()                                      # configurations from swarm.formation.plan
@@ -12,7 +12,7 @@
 The harness process holds one Zenoh session (peer, loopback scouting, like every component) and
 records the plant's truth, the agents' control reports and statuses as raw payloads from
 callbacks (decoded on demand). Every child is started through Procs, in its own process group,
-so a failing test still kills all of them. Ports come from conftest.free_port_base.
+so a failing test still kills all of them. Ports come from support.free_port_base.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from conftest import PY, free_port_base, new_fleet, wait_for
+from support import PY, free_port_base, new_fleet, wait_for
 
 from swarm.errors import WireError
 from swarm.formation import scaling
@@ -229,7 +229,7 @@ class FleetHarness:
         """SIGKILL an agent's process group; returns the wall-clock ns just before the kill."""
         proc = self.agents[agent_id]
         kill_ns = time.time_ns()
-        os.killpg(proc.pid, signal.SIGKILL)
+        proc.signal(signal.SIGKILL)
         proc.wait(10)
         return kill_ns
 

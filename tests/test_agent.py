@@ -11,7 +11,6 @@ Formation numbers come from the plant's truth (never seen by the agents).
 from __future__ import annotations
 
 import math
-import os
 import re
 import signal
 import time
@@ -22,7 +21,6 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import pytest
-from conftest import PY, REPO, Procs, free_port_base, new_fleet, wait_for
 from harness import (
     FleetHarness,
     FormationMetrics,
@@ -31,6 +29,7 @@ from harness import (
     formation_metrics,
     max_edge_errors,
 )
+from support import PY, REPO, Procs, free_port_base, new_fleet, wait_for
 
 from swarm.formation import control, scaling
 from swarm.messages import (
@@ -138,7 +137,7 @@ def paper(tmp_path_factory):
             h.wait_state("landing", "landed", ids=[4])
             notes["resume_stopped"] = h.command("resume", ids=[4])[4]
             proc = h.agents[1]
-            os.killpg(proc.pid, signal.SIGTERM)
+            proc.signal(signal.SIGTERM)
             notes["sigterm_code"] = proc.wait(15)
             notes["agent1_log"] = procs.log("agent1")
             yield Run(h, t0, metrics, reports, states, h.status_log(), notes)

@@ -7,8 +7,8 @@ import json
 
 import msgspec
 import pytest
-from conftest import REPO, wait_for
 from harness import FleetHarness
+from support import REPO, wait_for
 
 from swarm.messages import AgentConfig, decode, encode
 from swarm.net import keys, transport

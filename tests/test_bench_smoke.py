@@ -12,7 +12,7 @@ from pathlib import Path
 
 import psutil
 import pytest
-from conftest import PY, REPO, new_fleet
+from support import PY, REPO, new_fleet
 
 pytestmark = pytest.mark.slow
 

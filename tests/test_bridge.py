@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import PY, free_port_base, wait_for
+from support import PY, free_port_base, wait_for
 
 from swarm import geo
 from swarm.errors import VehicleError
@@ -46,7 +46,7 @@ def start_plant(procs, name: str, vehicles: int, extra: list[str] = ()) -> tuple
 
 @pytest.fixture(scope="module")
 def plant(tmp_path_factory):
-    from conftest import Procs
+    from support import Procs
 
     group = Procs(tmp_path_factory.mktemp("bridge"))
     try:

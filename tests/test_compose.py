@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from conftest import REPO
+from support import REPO
 
 from agent_proc.__main__ import build_parser as agent_parser
 from ground_station.__main__ import build_parser as ground_parser

@@ -24,8 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from conftest import Procs, new_fleet
 from harness import FleetHarness
+from support import Procs, new_fleet
 from test_faults import (
     MACHINE_FREEZE_S,
     NS,

@@ -30,7 +30,6 @@ the slack a loaded 2-core box needs; formation errors come from the truth, which
 
 from __future__ import annotations
 
-import os
 import re
 import signal
 import subprocess
@@ -43,7 +42,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import PY, REPO, Procs, new_fleet, wait_for
 from harness import (
     FleetHarness,
     FormationMetrics,
@@ -51,6 +49,7 @@ from harness import (
     formation_metrics,
     max_edge_errors,
 )
+from support import PY, REPO, Child, Procs, new_fleet, wait_for
 
 from swarm.errors import WireError
 from swarm.formation import scaling
@@ -325,8 +324,8 @@ class FaultFleet:
     root: Path
     tap: Tap
     agents_alive: transport.LivelinessWatcher
-    ground: subprocess.Popen
-    recorder: subprocess.Popen
+    ground: Child
+    recorder: Child
     t0_ns: int
     config_id: int
     killed: set[int] = field(default_factory=set)  # pids SIGKILLed on purpose
@@ -521,7 +520,7 @@ def test_agent_sigstop_detected_by_lease_then_sigcont_rejoins(ff: FaultFleet) ->
     ff.agents_alive.events()  # forget older joins and leaves
     proc = h.agents[3]
     hang_ns = time.time_ns()
-    os.killpg(proc.pid, signal.SIGSTOP)
+    proc.signal(signal.SIGSTOP)
     try:
         gone = wait_for(
             lambda: next((ns for ident, alive, ns in ff.agents_alive.events()
@@ -550,7 +549,7 @@ def test_agent_sigstop_detected_by_lease_then_sigcont_rejoins(ff: FaultFleet) ->
                        if r.agent_id == nb and r.stamp_ns > int(gone)), (  # type: ignore[arg-type]
                 f"agent {nb} never saw the lease of agent 3 expire")
     finally:
-        os.killpg(proc.pid, signal.SIGCONT)
+        proc.signal(signal.SIGCONT)
     cont_ns = time.time_ns()
 
     def back() -> int | None:
@@ -585,13 +584,13 @@ def test_agent_hung_shorter_than_its_lease_comes_back(ff: FaultFleet) -> None:
     log_mark = len(ff.ground_log())
     ff.agents_alive.events()
     hang_ns = time.time_ns()
-    os.killpg(proc.pid, signal.SIGSTOP)
+    proc.signal(signal.SIGSTOP)
     try:
         wait_for(lambda: "vehicle 4: offboard setpoints lost" in ff.procs.log("plant")[plant_mark:],
                  5, "the failsafe of vehicle 4")
         wait_for(lambda: time.time_ns() >= hang_ns + int(SHORT_HANG_S * NS), 5, "the short hang")
     finally:
-        os.killpg(proc.pid, signal.SIGCONT)
+        proc.signal(signal.SIGCONT)
     cont_ns = time.time_ns()
     lease_lapsed = any(ident == "4" and not alive for ident, alive, _ns in ff.agents_alive.events())
     if lease_lapsed:  # the box stalled this process past the lease: a long hang (recovers too)
@@ -639,7 +638,7 @@ def test_recorder_sigkill_recovered_and_restarted(ff: FaultFleet) -> None:
     mcap = ff.root / "run.mcap"
     ff.killed.add(ff.recorder.pid)
     kill_ns = time.time_ns()
-    os.killpg(ff.recorder.pid, signal.SIGKILL)
+    ff.recorder.signal(signal.SIGKILL)
     ff.recorder.wait(10)
 
     # The run goes on: every agent in the mission, the formation within the clean tolerance.
@@ -683,7 +682,7 @@ def test_ground_station_sigkill_fleet_flies_on(ff: FaultFleet) -> None:
     h = ff.h
     ff.killed.add(ff.ground.pid)
     kill_ns = time.time_ns()
-    os.killpg(ff.ground.pid, signal.SIGKILL)
+    ff.ground.signal(signal.SIGKILL)
     ff.ground.wait(10)
 
     # The agents never needed it: they keep flying the uploaded mission.
@@ -706,17 +705,17 @@ def test_agent_failsafe_recovers_by_itself_without_a_ground_station(ff: FaultFle
     ff.require_converged()
     h, tap = ff.h, ff.tap
     proc = h.agents[2]
-    name = next(n for n, p in ff.procs.children if p is proc)
+    name = proc.name
     plant_mark, agent_mark = len(ff.procs.log("plant")), len(ff.procs.log(name))
     hang_ns = time.time_ns()
-    os.killpg(proc.pid, signal.SIGSTOP)
+    proc.signal(signal.SIGSTOP)
     try:
         wait_for(lambda: "vehicle 2: offboard setpoints lost" in ff.procs.log("plant")[plant_mark:],
                  5, "the failsafe of vehicle 2")
         failsafe_ns = time.time_ns()
         wait_for(lambda: time.time_ns() >= hang_ns + int(SHORT_HANG_S * NS), 5, "the short hang")
     finally:
-        os.killpg(proc.pid, signal.SIGCONT)
+        proc.signal(signal.SIGCONT)
     cont_ns = time.time_ns()
     _report("selfheal_failsafe_seen_s", (failsafe_ns - hang_ns) / NS)
 
@@ -781,12 +780,12 @@ def test_a_new_ground_station_takes_over_monitor_hold_stop(ff: FaultFleet) -> No
     assert status["modes"] == {"HOLD": 4} and status["armed"] == 4, status
 
 
-def plant_status(procs: Procs, plant: subprocess.Popen, log_name: str = "plant") -> dict[str, Any]:
+def plant_status(procs: Procs, plant: Child, log_name: str = "plant") -> dict[str, Any]:
     """Ask the plant for a PLANT_STATUS line now (SIGUSR1) and return it parsed."""
     import json
 
     mark = procs.log(log_name).count("PLANT_STATUS")
-    os.kill(plant.pid, signal.SIGUSR1)
+    plant.signal(signal.SIGUSR1)
     wait_for(lambda: procs.log(log_name).count("PLANT_STATUS") > mark, 10, "a PLANT_STATUS line")
     line = [x for x in procs.log(log_name).splitlines() if "PLANT_STATUS" in x][-1]
     return json.loads(line.split("PLANT_STATUS", 1)[1])
@@ -796,11 +795,11 @@ def test_every_survivor_exits_0_on_sigterm(ff: FaultFleet) -> None:
     from swarm.recording.mcap_io import summarize
 
     h = ff.h
-    codes = {f"agent{i}": ff.procs.stop(p, timeout_s=15) for i, p in h.agents.items()}
-    codes["recorder"] = ff.procs.stop(ff.recorder, timeout_s=20)
-    codes["plant"] = ff.procs.stop(h.plant, timeout_s=15)
+    codes = {f"agent{i}": ff.procs.stop(p, grace_s=15) for i, p in h.agents.items()}
+    codes["recorder"] = ff.procs.stop(ff.recorder, grace_s=20)
+    codes["plant"] = ff.procs.stop(h.plant, grace_s=15)
     assert codes == {k: 0 for k in codes}, codes
-    killed = {name: p.returncode for name, p in ff.procs.children if p.pid in ff.killed}
+    killed = {p.name: p.returncode for p in ff.procs.children if p.pid in ff.killed}
     assert set(killed.values()) == {-signal.SIGKILL}, killed
     new = summarize(ff.root / "run.1.mcap")
     assert not new.state.truncated and new.messages > 0

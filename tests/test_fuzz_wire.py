@@ -18,10 +18,10 @@ import time
 import msgspec
 import msgspec.inspect as mi
 import pytest
-from conftest import wait_for
 from garbage import MUTATIONS, example_messages, fleet_layout, mutate, random_payload, spray_garbage
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from support import wait_for
 
 from swarm import messages
 from swarm.errors import WireError

@@ -9,7 +9,7 @@ import subprocess
 
 import numpy as np
 import pytest
-from conftest import PY, REPO, new_fleet
+from support import PY, REPO, new_fleet
 
 from ground_station.__main__ import build_parser, main
 from ground_station.monitor import (

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import msgspec
 import pytest
-from conftest import PY, REPO, Procs, new_fleet, wait_for
 from harness import FleetHarness
+from support import PY, REPO, Procs, new_fleet, wait_for
 from test_ground import run_under_pty
 
 from ground_station import GroundStation, UploadFailed, prepare_mission, upload_mission

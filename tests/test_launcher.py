@@ -9,8 +9,8 @@ import time
 
 import psutil
 import pytest
-from conftest import PY, REPO, free_port_base, new_fleet, wait_for
 from harness import STRICT
+from support import PY, REPO, free_port_base, new_fleet, wait_for
 
 from swarm.recording.report import convergence_failure
 

@@ -32,9 +32,9 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import PY, Procs, new_fleet, wait_for
 from garbage import spray_garbage
 from harness import FleetHarness
+from support import PY, Procs, new_fleet, wait_for
 from test_faults import (
     CLEAN_TOL_M,
     MACHINE_FREEZE_S,
@@ -103,8 +103,8 @@ class LiveFleet:
 
     def all_alive(self) -> None:
         """Every process but the recorder (judged on its own by the last test) still runs."""
-        dead = {name: p.returncode for name, p in self.procs.children
-                if p.poll() is not None and name != "recorder"}
+        dead = {p.name: p.returncode for p in self.procs.children
+                if p.poll() is not None and p.name != "recorder"}
         assert not dead, f"processes died: {dead}"
 
 
@@ -358,9 +358,9 @@ def test_every_process_exits_0_on_sigterm(live: LiveFleet) -> None:
 
     wait_for(monitor_says_4_running, 10, "the monitor to show 4 agents running")
     h.command("stop")  # the mission ends here in the recording (the report's window)
-    codes = {"monitor": live.procs.stop(live.monitor, timeout_s=15)}
-    codes.update({f"agent{i}": live.procs.stop(p, timeout_s=15) for i, p in h.agents.items()})
-    codes["plant"] = live.procs.stop(h.plant, timeout_s=15)
+    codes = {"monitor": live.procs.stop(live.monitor, grace_s=15)}
+    codes.update({f"agent{i}": live.procs.stop(p, grace_s=15) for i, p in h.agents.items()})
+    codes["plant"] = live.procs.stop(h.plant, grace_s=15)
     assert codes == {k: 0 for k in codes}, codes
 
 
@@ -370,7 +370,7 @@ def test_the_recorder_survived_and_recorded_every_garbage_payload(live: LiveFlee
     from swarm.recording.report import build_report
 
     h = live.h
-    code = live.procs.stop(live.recorder, timeout_s=20)
+    code = live.procs.stop(live.recorder, grace_s=20)
     log = live.procs.log("recorder")
     assert code == 0, log[-600:]
     bad = {m[1]: int(m[2]) for m in re.finditer(r"^\s+(\S+)\s+\d+\s+\d+\s+\d+\s+(\d+)$", log, re.M)}

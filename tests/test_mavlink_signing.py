@@ -11,7 +11,7 @@ import stat
 import time
 
 import pytest
-from conftest import free_port_base, wait_for
+from support import free_port_base, wait_for
 
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink: signing needs MAVLink 2
 

@@ -6,8 +6,8 @@ import json
 import os
 
 import pytest
-from conftest import wait_for
 from mcap.reader import make_reader
+from support import wait_for
 
 from swarm.commands.recover import main as recover_main
 from swarm.errors import RecordingError

@@ -32,8 +32,8 @@ import msgspec
 import numpy as np
 import pytest
 import yaml
-from conftest import PY, REPO, Procs, wait_for
 from netns import NET, Topology, process_netns_inode, unavailable_reason
+from support import PY, REPO, Child, Procs, wait_for
 
 from swarm.messages import ControlReport, TruthFrame
 from swarm.net import keys
@@ -111,13 +111,13 @@ def _tail(procs: Procs, name: str, lines: int = 25) -> str:
     return "\n".join(procs.log(name).splitlines()[-lines:])
 
 
-def _start(topo: Topology, procs: Procs, service: str, name: str, argv: list[str], ready: str) -> subprocess.Popen:
+def _start(topo: Topology, procs: Procs, service: str, name: str, argv: list[str], ready: str) -> Child:
     proc = procs.start(name, topo[service].wrap(argv))
     wait_for(lambda: _alive_and(procs, proc, name, ready), 90, f"{name} to be ready ({ready!r} in its log)", 0.1)
     return proc
 
 
-def start_fleet(topo: Topology, procs: Procs, cmds: dict[str, list[str]], before_ground=None) -> dict[str, subprocess.Popen]:
+def start_fleet(topo: Topology, procs: Procs, cmds: dict[str, list[str]], before_ground=None) -> dict[str, Child]:
     """Router, recorder, plant, agents (each until ready), then the ground station."""
     running = {}
     for name in ("router", "recorder", "plant"):
@@ -137,19 +137,19 @@ def start_fleet(topo: Topology, procs: Procs, cmds: dict[str, list[str]], before
     return running
 
 
-def _alive_and(procs: Procs, proc: subprocess.Popen, name: str, text: str) -> bool:
+def _alive_and(procs: Procs, proc: Child, name: str, text: str) -> bool:
     if proc.poll() is not None:
         raise AssertionError(f"{name} exited with {proc.returncode}:\n{_tail(procs, name)}")
     return text in procs.log(name)
 
 
-def stop_in_order(procs: Procs, running: dict[str, subprocess.Popen]) -> dict[str, int | None]:
+def stop_in_order(procs: Procs, running: dict[str, Child]) -> dict[str, int | None]:
     """SIGTERM like the launcher: agents and plant first, then the recorder, then the router."""
     order = [n for n in running if n not in ("recorder", "router", "ground")][::-1] + ["recorder", "router"]
-    return {name: procs.stop(running[name], timeout_s=15) for name in order}
+    return {name: procs.stop(running[name], grace_s=15) for name in order}
 
 
-def check_isolation(topo: Topology, running: dict[str, subprocess.Popen], serial: dict[str, set[str]]) -> None:
+def check_isolation(topo: Topology, running: dict[str, Child], serial: dict[str, set[str]]) -> None:
     """No loopback shortcut: every process sits in its own namespace, each namespace holds lo,
     its switch port (eth0) and its declared serial devices only, and no route leaves it."""
     own = process_netns_inode(os.getpid())
@@ -369,9 +369,9 @@ def _held_still(truth: list[TruthFrame], since_ns: int, until_ns: int) -> float:
     return max(speeds)
 
 
-def _plant_status_now(procs: Procs, plant: subprocess.Popen) -> dict:
+def _plant_status_now(procs: Procs, plant: Child) -> dict:
     before = procs.log("plant").count("PLANT_STATUS")
-    os.killpg(plant.pid, signal.SIGUSR1)  # the plant logs a PLANT_STATUS line on SIGUSR1
+    plant.signal(signal.SIGUSR1)  # the plant logs a PLANT_STATUS line on SIGUSR1
     wait_for(lambda: procs.log("plant").count("PLANT_STATUS") > before, 10, "the plant's status line")
     return _plant_status(procs, before)
 
@@ -398,7 +398,7 @@ def test_partition_of_one_agent(netns_ok, procs: Procs, fleet: str, tmp_path: Pa
                 serial[f"agent{i}"] = {"mav0"}
             topo.write_hosts()
 
-            def observer() -> dict[str, subprocess.Popen]:
+            def observer() -> dict[str, Child]:
                 argv = [PY, str(REPO / "tests" / "netns.py"), "observe", fleet, str(watch_path), *zenoh_client]
                 return {"observer": _start(topo, procs, "ground", "observer", argv, _READY["observer"])}
 
@@ -465,7 +465,7 @@ def test_partition_of_one_agent(netns_ok, procs: Procs, fleet: str, tmp_path: Pa
             end2 = wait_for(back_in_mission, 45, f"agent {CUT} to fly the mission again", poll_s=0.2)
             status2 = _plant_status_now(procs, running["plant"])
 
-            ground_code = procs.stop(running["ground"], timeout_s=20)
+            ground_code = procs.stop(running["ground"], grace_s=20)
             procs.stop(running["observer"])
             codes = stop_in_order(procs, {k: v for k, v in running.items() if k not in ("ground", "observer")})
             serial_packets = {i: topo.packets(f"agent{i}", "mav0") for i in AGENTS}

@@ -13,7 +13,6 @@ import atexit
 import functools
 import json
 import math
-import os
 import shutil
 import signal
 import subprocess
@@ -28,7 +27,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from conftest import PY, REPO, Procs, new_fleet, wait_for  # noqa: E402
+from support import PY, REPO, Procs, new_fleet, wait_for  # noqa: E402
 
 from swarm.messages import AgentConfig, ControlReport, DesignRecord, NeighbourInput, decode  # noqa: E402
 from swarm.net import keys  # noqa: E402
@@ -273,7 +272,7 @@ def recorded_run() -> Recording:
         pub = procs.start("fleet", [PY, THIS, "fleet", fleet, "--duration", "2.5"])
         pub.wait(60)
         assert pub.returncode == 0, procs.log("fleet")
-        os.killpg(rec.pid, signal.SIGINT)
+        rec.signal(signal.SIGINT)
         rec.wait(30)
         return Recording(
             path=root / "run.mcap",
@@ -381,7 +380,7 @@ def test_sigkill_mid_run_then_recover_loses_at_most_about_a_second(tmp_path, pro
     rec = start_recorder(procs, "recorder", fleet, out)
     pub = procs.start("fleet", [PY, THIS, "fleet", fleet, "--duration", "6"])
     wait_for(lambda: "tick 125" in procs.log("fleet"), 30, "2.5 s of publishing")
-    os.killpg(rec.pid, signal.SIGKILL)
+    rec.signal(signal.SIGKILL)
     killed_ns = time.time_ns()
     rec.wait(10)
     procs.stop(pub)
@@ -411,7 +410,7 @@ def test_sigkill_mid_run_then_recover_loses_at_most_about_a_second(tmp_path, pro
     size = out.stat().st_size
     rec2 = start_recorder(procs, "recorder2", fleet, out)
     assert f"-> {tmp_path / 'run.1.mcap'}" in procs.log("recorder2")
-    os.killpg(rec2.pid, signal.SIGTERM)
+    rec2.signal(signal.SIGTERM)
     assert rec2.wait(30) == 0
     assert out.stat().st_size == size
     assert summarize(tmp_path / "run.1.mcap").state.complete
@@ -533,7 +532,7 @@ def test_recorder_process_survives_hostile_payloads_and_records_them_raw(tmp_pat
         for pub in pubs.values():
             pub.undeclare()
     assert rec.poll() is None, procs.log("recorder")
-    os.killpg(rec.pid, signal.SIGINT)
+    rec.signal(signal.SIGINT)
     assert rec.wait(30) == 0, procs.log("recorder")
     log = procs.log("recorder")
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -21,7 +20,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from conftest import PY, REPO, new_fleet, wait_for  # noqa: E402
+from support import PY, REPO, new_fleet, wait_for  # noqa: E402
 from test_recorder import recorded_run  # noqa: E402
 
 from swarm.messages import AgentState, ControlReport, decode, encode  # noqa: E402
@@ -336,7 +335,7 @@ def test_record_and_verify_a_real_4_agent_run(procs, tmp_path):
         run.takeoff()
         run.start()
         run.wait_mission_time(4.0)
-    os.killpg(rec.pid, signal.SIGINT)
+    rec.signal(signal.SIGINT)
     assert rec.wait(30) == 0, procs.log("recorder")
     # Live states and reports are best effort: on a loaded 2-core box a few may not reach the
     # recorder (it counts them as gaps). Every tick that was recorded whole must reproduce.

@@ -14,8 +14,8 @@ from pathlib import Path
 import msgspec
 import pytest
 import zenoh
-from conftest import PY, REPO, Procs, free_port_base, wait_for
 from secure_tool import MARKER, is_forged
+from support import PY, REPO, Procs, free_port_base, wait_for
 
 from swarm.errors import TransportError
 from swarm.messages import AgentConfig, AgentState, ConfigAck, FleetCommand, decode, encode
@@ -68,7 +68,7 @@ def _cannot_connect(path: Path, **extra) -> str:
 @pytest.fixture(scope="module")
 def secure(tmp_path_factory):
     """A router with the ACL of a 3-agent fleet; yields (fleet, {identity: config path})."""
-    from conftest import new_fleet
+    from support import new_fleet
 
     base = tmp_path_factory.mktemp("secure")
     fleet = new_fleet("sec")

@@ -8,7 +8,7 @@ import time
 
 import msgspec
 import pytest
-from conftest import PY, REPO, free_port_base, new_fleet, wait_for
+from support import PY, REPO, free_port_base, new_fleet, wait_for
 
 from swarm.errors import NoAgentError, TransportError
 from swarm.messages import AgentConfig, AgentState, CommandAck, FleetCommand, encode

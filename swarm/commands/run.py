@@ -14,13 +14,13 @@ import argparse
 import json
 import os
 import signal
-import subprocess
 import sys
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from swarm import process
 from swarm.errors import LaunchError, SwarmError
 from swarm.net import keys, transport
 from swarm.recording.report import convergence_failure
@@ -35,7 +35,7 @@ _GRACE_S = 5.0
 class Child:
     name: str
     argv: list[str]
-    proc: subprocess.Popen | None = None
+    proc: process.Child | None = None
     critical: bool = True  # its early death aborts the run
 
     def alive(self) -> bool:
@@ -144,17 +144,7 @@ class _Run:
         self.reason = ""
 
     def _start(self, child: Child) -> None:
-        log = open(self.logs / f"{child.name}.log", "wb")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        child.proc = subprocess.Popen(
-            child.argv,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            env=env,
-            start_new_session=True,
-        )
-        log.close()
+        child.proc = process.start(child.argv, name=child.name, log=self.logs / f"{child.name}.log")
 
     def _dead_child(self) -> Child | None:
         for child in self.children:
@@ -238,31 +228,12 @@ class _Run:
                 time.sleep(0.2)
 
     def shutdown(self) -> dict[str, int | None]:
-        """Stop in reverse start order; SIGKILL what does not stop within the grace period."""
-        codes: dict[str, int | None] = {}
+        """Stop in reverse start order, the recorder and the router last; SIGKILL what does not
+        stop within the grace period."""
         order = [c for c in reversed(self.children) if c.name not in ("recorder", "router")]
         order += [c for c in self.children if c.name == "recorder"]
         order += [c for c in self.children if c.name == "router"]
-        for child in order:
-            if child.alive():
-                _signal_group(child.proc, signal.SIGTERM)
-        for child in order:
-            if child.proc is None:
-                continue
-            try:
-                child.proc.wait(_GRACE_S)
-            except subprocess.TimeoutExpired:
-                _signal_group(child.proc, signal.SIGKILL)
-                child.proc.wait(5)
-            codes[child.name] = child.proc.returncode
-        return codes
-
-
-def _signal_group(proc: subprocess.Popen, sig: int) -> None:
-    try:
-        os.killpg(proc.pid, sig)
-    except ProcessLookupError:
-        pass
+        return process.stop_all([c.proc for c in order if c.proc is not None], _GRACE_S)
 
 
 def _summarise(report: dict) -> list[str]:

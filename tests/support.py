@@ -1,0 +1,104 @@
+"""Shared test helpers: paths, fleet names, free ports, `wait_for`, process groups, and the result
+of a real `swarm run`. Test modules import them (`from support import ...`); conftest.py keeps
+the fixtures only. tests/ is on sys.path (pytest puts the rootdir conftest's folder there)."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import socket
+import sys
+import time
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+
+from swarm.process import DEFAULT_GRACE_S, Child, ProcessGroup
+
+__all__ = [
+    "REPO",
+    "PY",
+    "Child",
+    "Procs",
+    "RunResult",
+    "free_port_base",
+    "machine_stalled_through",
+    "new_fleet",
+    "wait_for",
+]
+
+REPO = Path(__file__).resolve().parents[1]
+PY = sys.executable
+
+
+def new_fleet(prefix: str = "t") -> str:
+    """A fleet name no other test uses (tests can run side by side)."""
+    return f"{prefix}{os.getpid()}_{uuid.uuid4().hex[:6]}"
+
+
+def _udp_free(port: int) -> bool:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        s.bind(("127.0.0.1", port))
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
+
+
+def free_port_base(count: int, lo: int = 20000, hi: int = 60000) -> int:
+    """A base port such that base..base+count-1 are free UDP ports on loopback right now."""
+    rng = random.Random(uuid.uuid4().int)
+    for _ in range(200):
+        base = rng.randrange(lo, hi - count)
+        if all(_udp_free(base + i) for i in range(count)):
+            return base
+    raise RuntimeError(f"no free range of {count} UDP ports")
+
+
+def wait_for(cond: Callable[[], object], timeout_s: float, what: str, poll_s: float = 0.02) -> object:
+    """Poll cond() until truthy; fail the test naming what was awaited."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = cond()
+        if value:
+            return value
+        time.sleep(poll_s)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+class Procs(ProcessGroup):
+    """A test's children (swarm.process.ProcessGroup): run from the repository, logs in the
+    test's directory, every one stopped (CONT, TERM, grace, KILL) on close, even on failure."""
+
+    def __init__(self, log_dir: Path, grace_s: float = DEFAULT_GRACE_S) -> None:
+        super().__init__(log_dir, cwd=REPO, grace_s=grace_s)
+
+
+class RunResult:
+    """A finished `swarm run` (shared by the tests that inspect a real distributed run)."""
+
+    def __init__(self, out: Path, returncode: int, stdout: str, stderr: str, fleet: str) -> None:
+        self.out = out
+        self.returncode = returncode
+        self.stdout = stdout
+        self.stderr = stderr
+        self.fleet = fleet
+
+    @property
+    def mcap(self) -> Path:
+        return self.out / "run.mcap"
+
+
+def machine_stalled_through(out: Path) -> bool:
+    """A run whose steady-state window the machine stalled through for the most part (its
+    report says "nothing to judge"): it measured the machine, not the fleet."""
+    try:
+        form = json.loads((out / "report.json").read_text())["formation"]
+    except (OSError, ValueError, KeyError):
+        return False
+    stalls = form.get("machine_stalls") or {}
+    raw = form.get("steady_state_max_abs_error_m")
+    return raw is not None and raw >= 0.05 and stalls.get("excluded_fraction", 0.0) >= 0.5
