@@ -21,14 +21,14 @@ import threading
 from agent_proc.agent import AgentOptions
 from agent_proc.process import run
 from swarm.errors import SwarmError
-from swarm.mavlink.link import (
+from swarm.mavlink.conventions import (
     DEFAULT_AGENT_PORT_BASE,
     DEFAULT_PLANT_PORT_BASE,
     default_connection,
     default_out,
-    load_key,
     parse_out,
 )
+from swarm.mavlink.signing import load_key
 from swarm.net import transport
 
 __all__ = ["main", "build_parser", "options_from_args"]

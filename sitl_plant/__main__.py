@@ -20,6 +20,11 @@ import sys
 from sitl_plant.plant import READY_TAG, Plant, PlantConfig
 from swarm.errors import SwarmError
 from swarm.geo import Geodetic
+from swarm.mavlink.conventions import (
+    DEFAULT_AGENT_PORT_BASE,
+    DEFAULT_GCS_PORT,
+    DEFAULT_PLANT_PORT_BASE,
+)
 
 __all__ = ["main", "build_parser", "config_from_args"]
 
@@ -57,9 +62,15 @@ def build_parser() -> argparse.ArgumentParser:
         " (e.g. agent{id} in docker-compose)",
     )
     p.add_argument("--bind", default="0.0.0.0", help="address the vehicle ports bind to")
-    p.add_argument("--agent-port-base", type=int, default=14540, help="vehicle i sends to this + i - 1")
-    p.add_argument("--plant-port-base", type=int, default=14580, help="vehicle i listens on this + i - 1")
-    p.add_argument("--gcs-port", type=int, default=14550, help="ground station port for the whole swarm (0: off)")
+    p.add_argument(
+        "--agent-port-base", type=int, default=DEFAULT_AGENT_PORT_BASE, help="vehicle i sends to this + i - 1"
+    )
+    p.add_argument(
+        "--plant-port-base", type=int, default=DEFAULT_PLANT_PORT_BASE, help="vehicle i listens on this + i - 1"
+    )
+    p.add_argument(
+        "--gcs-port", type=int, default=DEFAULT_GCS_PORT, help="ground station port for the whole swarm (0: off)"
+    )
     p.add_argument(
         "--mavlink-key",
         default=None,
@@ -91,9 +102,9 @@ def config_from_args(args: argparse.Namespace) -> PlantConfig:
     if vehicles is None:
         if args.scenario is None:
             raise SwarmError("--vehicles is required without --scenario")
-        from sitl_plant.plant import _scenario_agent_count
+        from sitl_plant.initial import scenario_agent_count
 
-        vehicles = _scenario_agent_count(args.scenario)
+        vehicles = scenario_agent_count(args.scenario)
     return PlantConfig(
         vehicles=vehicles,
         fleet=args.fleet,

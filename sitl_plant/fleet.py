@@ -22,15 +22,43 @@ touchdown.
 from __future__ import annotations
 
 import math
-import struct
 from dataclasses import dataclass, field
-from enum import IntEnum
 from typing import Any
 
 import numpy as np
 
+from sitl_plant.modes import (
+    MAV_RESULT,
+    MODE_OF_MAIN_SUB,
+    PX4_MODES,
+    SETPOINT_MASKS,
+    Mode,
+    custom_mode_of,
+)
+from sitl_plant.params import PARAM_NAMES, FleetParams, ParamsMixin, param_table
+from sitl_plant.reports import ReportsMixin
 from swarm.clock import NS_PER_S
 from swarm.geo import Geodetic, geodetic_to_ned, ned_to_geodetic
+from swarm.mavlink import px4
+from swarm.mavlink.conventions import (
+    CMD_COMPONENT_ARM_DISARM,
+    CMD_DO_SET_MODE,
+    CMD_NAV_LAND,
+    CMD_NAV_TAKEOFF,
+    CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+    CMD_REQUEST_MESSAGE,
+    CMD_SET_MESSAGE_INTERVAL,
+    FORCE_DISARM_MAGIC,
+    IGNORE_YAW,
+    IGNORE_YAW_RATE,
+    LANDED_IN_AIR,
+    LANDED_LANDING,
+    LANDED_ON_GROUND,
+    LANDED_TAKEOFF,
+    MAV_FRAME_BODY_NED,
+    MAV_FRAME_LOCAL_NED,
+    MODE_FLAG_CUSTOM,
+)
 
 __all__ = [
     "Mode",
@@ -44,134 +72,6 @@ __all__ = [
     "MAV_RESULT",
     "SETPOINT_MASKS",
 ]
-
-# --- MAVLink constants used here (values from the common dialect) ---------------------------
-MAV_RESULT = {
-    "ACCEPTED": 0,
-    "TEMPORARILY_REJECTED": 1,
-    "DENIED": 2,
-    "UNSUPPORTED": 3,
-    "FAILED": 4,
-}
-MAV_FRAME_LOCAL_NED = 1
-MAV_FRAME_BODY_NED = 8
-CMD_NAV_LAND = 21
-CMD_NAV_TAKEOFF = 22
-CMD_DO_SET_MODE = 176
-CMD_COMPONENT_ARM_DISARM = 400
-CMD_SET_MESSAGE_INTERVAL = 511
-CMD_REQUEST_MESSAGE = 512
-CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
-FORCE_MAGIC = 21196  # param2 of ARM_DISARM: force (disarm in air)
-MODE_FLAG_CUSTOM = 1
-LANDED_ON_GROUND = 1
-LANDED_IN_AIR = 2
-LANDED_TAKEOFF = 3
-LANDED_LANDING = 4
-
-# POSITION_TARGET_TYPEMASK: bits set = ignore.
-_IGNORE_POS = 0x007
-_IGNORE_VEL = 0x038
-_IGNORE_ACC = 0x1C0
-_FORCE = 0x200
-_IGNORE_YAW = 0x400
-_IGNORE_YAW_RATE = 0x800
-# Velocity setpoints: position and acceleration ignored, velocity used; yaw and yaw rate each
-# optional; the force bit is meaningless once acceleration is ignored. This covers 3527
-# (velocity only), 1479 (velocity + yaw rate, MAVSDK set_velocity_body), 2503 (velocity + yaw,
-# MAVSDK set_velocity_ned) and 455 (velocity + yaw + yaw rate; yaw wins, as on PX4).
-SETPOINT_MASKS = frozenset(
-    _IGNORE_POS | _IGNORE_ACC | force | yaw
-    for force in (0, _FORCE)
-    for yaw in (0, _IGNORE_YAW, _IGNORE_YAW_RATE, _IGNORE_YAW | _IGNORE_YAW_RATE)
-)
-
-
-class Mode(IntEnum):
-    HOLD = 0  # AUTO LOITER: the failsafe and default mode
-    OFFBOARD = 1
-    TAKEOFF = 2
-    LAND = 3
-    POSCTL = 4  # without sticks it holds like LOITER
-
-
-# (main mode, sub mode) of the PX4 custom mode.
-PX4_MODES: dict[Mode, tuple[int, int]] = {
-    Mode.HOLD: (4, 3),
-    Mode.OFFBOARD: (6, 0),
-    Mode.TAKEOFF: (4, 2),
-    Mode.LAND: (4, 6),
-    Mode.POSCTL: (3, 0),
-}
-_MODE_OF_MAIN_SUB = {v: k for k, v in PX4_MODES.items()}
-# HEARTBEAT base_mode flags besides custom/armed, as PX4 reports them per mode.
-_BASE_FLAGS = {
-    Mode.HOLD: 4 | 8 | 16,  # auto | guided | stabilize
-    Mode.TAKEOFF: 4 | 8 | 16,
-    Mode.LAND: 4 | 8 | 16,
-    Mode.OFFBOARD: 4 | 8 | 16,
-    Mode.POSCTL: 64 | 16 | 8,  # manual input | stabilize | guided
-}
-
-
-def custom_mode_of(mode: Mode) -> int:
-    main, sub = PX4_MODES[mode]
-    return (main << 16) | (sub << 24)
-
-
-# --- parameters ---------------------------------------------------------------------------
-_REAL32 = 9
-_INT32 = 6
-
-
-@dataclass(frozen=True)
-class FleetParams:
-    """Plant-wide settings (per-vehicle copies live in the parameter tables)."""
-
-    tau_s: float = 0.0
-    max_speed_m_s: float = 0.0  # 0: no limit
-    offboard_loss_s: float = 0.5
-    takeoff_alt_m: float = 2.5
-    takeoff_speed_m_s: float = 1.5
-    land_speed_m_s: float = 0.7
-    yaw_rate_max_deg_s: float = 45.0
-    disarm_after_land_s: float = 2.0
-    origin: Geodetic = Geodetic(47.397742, 8.545594, 488.0)  # PX4 SITL's default home
-
-
-def _param_table(p: FleetParams, sysid: int) -> dict[str, tuple[int, float]]:
-    # (type, value). PX4 names; MPC_XY_VEL_MAX is PX4's default 12 m/s when no limit is set.
-    return {
-        "MIS_TAKEOFF_ALT": (_REAL32, p.takeoff_alt_m),
-        "COM_OF_LOSS_T": (_REAL32, p.offboard_loss_s),
-        "MPC_XY_VEL_MAX": (_REAL32, p.max_speed_m_s if p.max_speed_m_s > 0 else 12.0),
-        "MPC_TKO_SPEED": (_REAL32, p.takeoff_speed_m_s),
-        "MPC_LAND_SPEED": (_REAL32, p.land_speed_m_s),
-        "MPC_YAWRAUTO_MAX": (_REAL32, p.yaw_rate_max_deg_s),
-        "COM_DISARM_LAND": (_REAL32, p.disarm_after_land_s),
-        "COM_OBL_RC_ACT": (_INT32, 5),  # 5 = hold, what this plant does on offboard loss
-        "MAV_SYS_ID": (_INT32, sysid),
-        "MAV_COMP_ID": (_INT32, 1),
-        "MAV_TYPE": (_INT32, 2),
-        "SYS_AUTOSTART": (_INT32, 10015),
-    }
-
-
-PARAM_NAMES = tuple(_param_table(FleetParams(), 1))
-
-
-def _param_wire_value(ptype: int, value: float) -> float:
-    # PX4 encodes integer parameters bytewise in the float field.
-    if ptype == _INT32:
-        return struct.unpack("<f", struct.pack("<i", int(value)))[0]
-    return float(value)
-
-
-def _param_from_wire(ptype: int, wire_value: float) -> float:
-    if ptype == _INT32:
-        return float(struct.unpack("<i", struct.pack("<f", wire_value))[0])
-    return float(wire_value)
-
 
 # --- inputs and outputs ----------------------------------------------------------------------
 
@@ -213,7 +113,7 @@ def _wrap_pi(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2.0 * np.pi) - np.pi
 
 
-class Fleet:
+class Fleet(ParamsMixin, ReportsMixin):
     """State and autopilot of N vehicles (system ids 1..N, index = id - 1)."""
 
     def __init__(
@@ -241,7 +141,7 @@ class Fleet:
         self.sp_ns = np.full(n, np.iinfo(np.int64).min // 2, dtype=np.int64)
         self.takeoff_alt = np.zeros(n)  # target altitude above home during TAKEOFF
         self.touchdown_ns = np.full(n, -1, dtype=np.int64)
-        self.params_table = [_param_table(params, i + 1) for i in range(n)]
+        self.params_table = [param_table(params, i + 1) for i in range(n)]
         self.loss_ns = np.full(n, int(params.offboard_loss_s * NS_PER_S), dtype=np.int64)
         self.takeoff_alt_param = np.full(n, params.takeoff_alt_m)
         self.max_speed = np.full(n, params.max_speed_m_s)
@@ -382,8 +282,8 @@ class Fleet:
         if mask not in SETPOINT_MASKS:
             return "type_mask"
         vx, vy, vz = f["vx"], f["vy"], f["vz"]
-        use_yaw = not mask & _IGNORE_YAW
-        use_rate = not mask & _IGNORE_YAW_RATE
+        use_yaw = not mask & IGNORE_YAW
+        use_rate = not mask & IGNORE_YAW_RATE
         values = [vx, vy, vz] + ([f["yaw"]] if use_yaw else []) + ([f["yaw_rate"]] if use_rate else [])
         if not all(math.isfinite(v) for v in values):
             return "nonfinite"
@@ -443,7 +343,7 @@ class Fleet:
         if not self.armed[i]:
             return MAV_RESULT["ACCEPTED"]
         in_air = self.altitude_m()[i] > 0.1
-        if in_air and int(p2) != FORCE_MAGIC:
+        if in_air and int(p2) != FORCE_DISARM_MAGIC:
             return MAV_RESULT["DENIED"]
         self.armed[i] = False
         if in_air:  # forced disarm in the air: it falls
@@ -460,9 +360,9 @@ class Fleet:
         if not (math.isfinite(main) and math.isfinite(sub)):
             return MAV_RESULT["DENIED"]
         main_i, sub_i = int(main), int(sub)
-        if main_i in (3, 6):  # POSCTL and OFFBOARD have no sub modes
+        if main_i in (px4.MAIN_POSCTL, px4.MAIN_OFFBOARD):  # no sub modes
             sub_i = 0
-        mode = _MODE_OF_MAIN_SUB.get((main_i, sub_i))
+        mode = MODE_OF_MAIN_SUB.get((main_i, sub_i))
         if mode is None:
             return MAV_RESULT["UNSUPPORTED"]
         if mode == Mode.OFFBOARD and self.mode[i] != Mode.OFFBOARD and not self.setpoint_fresh(i, now_ns):
@@ -491,173 +391,3 @@ class Fleet:
         if self.altitude_m()[i] >= target - 1e-3:
             return self._enter(i, Mode.HOLD)
         return self._enter(i, Mode.TAKEOFF)
-
-    # --- parameters -----------------------------------------------------------------------
-    def param_value(self, i: int, name: str) -> tuple[str, dict[str, Any]] | None:
-        table = self.params_table[i]
-        entry = table.get(name)
-        if entry is None:
-            return None
-        ptype, value = entry
-        return (
-            "PARAM_VALUE",
-            {
-                "param_id": name.encode(),
-                "param_value": _param_wire_value(ptype, value),
-                "param_type": ptype,
-                "param_count": len(table),
-                "param_index": PARAM_NAMES.index(name),
-            },
-        )
-
-    def param_by_index(self, i: int, index: int) -> tuple[str, dict[str, Any]] | None:
-        if 0 <= index < len(PARAM_NAMES):
-            return self.param_value(i, PARAM_NAMES[index])
-        return None
-
-    def param_set(self, i: int, name: str, wire_value: float) -> tuple[str, dict[str, Any]] | None:
-        table = self.params_table[i]
-        entry = table.get(name)
-        if entry is None:
-            return None
-        ptype = entry[0]
-        value = _param_from_wire(ptype, wire_value)
-        if not math.isfinite(value):
-            return self.param_value(i, name)  # refused: echo the value in force
-        if name in ("MAV_SYS_ID", "MAV_COMP_ID", "MAV_TYPE", "SYS_AUTOSTART", "COM_OBL_RC_ACT"):
-            return self.param_value(i, name)  # read-only here
-        table[name] = (ptype, value)
-        if name == "MIS_TAKEOFF_ALT":
-            self.takeoff_alt_param[i] = value
-        elif name == "COM_OF_LOSS_T":
-            self.loss_ns[i] = int(max(value, 0.0) * NS_PER_S)
-        elif name == "MPC_XY_VEL_MAX" and self.params.max_speed_m_s > 0:
-            self.max_speed[i] = max(value, 0.0)
-        return self.param_value(i, name)
-
-    # --- telemetry content ---------------------------------------------------------------
-    def heartbeat(self, i: int) -> tuple[str, dict[str, Any]]:
-        mode = Mode(int(self.mode[i]))
-        armed = bool(self.armed[i])
-        return (
-            "HEARTBEAT",
-            {
-                "type": 2,  # MAV_TYPE_QUADROTOR
-                "autopilot": 12,  # MAV_AUTOPILOT_PX4
-                "base_mode": MODE_FLAG_CUSTOM | _BASE_FLAGS[mode] | (128 if armed else 0),
-                "custom_mode": custom_mode_of(mode),
-                "system_status": 4 if armed else 3,  # ACTIVE / STANDBY
-                "mavlink_version": 3,
-            },
-        )
-
-    def autopilot_version(self, i: int) -> tuple[str, dict[str, Any]]:
-        capabilities = (
-            0x0008  # COMMAND_INT
-            | 0x0080  # SET_POSITION_TARGET_LOCAL_NED
-            | 0x1000  # PARAM_ENCODE_BYTEWISE
-            | 0x2000  # MAVLINK2
-        )
-        return (
-            "AUTOPILOT_VERSION",
-            {
-                "capabilities": capabilities,
-                "flight_sw_version": (1 << 24) | (14 << 16) | (0 << 8) | 255,  # 1.14.0 official
-                "middleware_sw_version": 0,
-                "os_sw_version": 0,
-                "board_version": 0,
-                "vendor_id": 0,
-                "product_id": 0,
-                "uid": 0x5357_0000_0000_0000 | (i + 1),  # "SW" + vehicle id: unique per vehicle
-            },
-        )
-
-    def home_position(self, i: int, now_ns: int) -> tuple[str, dict[str, Any]]:
-        return (
-            "HOME_POSITION",
-            {
-                "latitude": int(round(self.home_geo.lat_deg[i] * 1e7)),
-                "longitude": int(round(self.home_geo.lon_deg[i] * 1e7)),
-                "altitude": int(round(self.home_geo.alt_m[i] * 1000.0)),
-                "x": 0.0,
-                "y": 0.0,
-                "z": 0.0,
-                "q": (1.0, 0.0, 0.0, 0.0),
-                "approach_x": 0.0,
-                "approach_y": 0.0,
-                "approach_z": 0.0,
-                "time_usec": (now_ns - self.boot_ns) // 1000,
-            },
-        )
-
-    def message_on_request(self, i: int, msgid: int, now_ns: int) -> tuple[str, dict[str, Any]] | None:
-        """A message produced on MAV_CMD_REQUEST_MESSAGE, or None if this plant has none."""
-        if msgid == 148:
-            return self.autopilot_version(i)
-        if msgid == 242:
-            return self.home_position(i, now_ns)
-        if msgid == 0:
-            return self.heartbeat(i)
-        slow = {m[0]: m for m in self.slow_messages(i, now_ns)}
-        by_id = {1: "SYS_STATUS", 245: "EXTENDED_SYS_STATE", 24: "GPS_RAW_INT", 147: "BATTERY_STATUS"}
-        name = by_id.get(msgid)
-        return slow.get(name) if name else None
-
-    def slow_messages(self, i: int, now_ns: int) -> list[tuple[str, dict[str, Any]]]:
-        """The 1 Hz status messages MAVSDK and ground stations look at for health."""
-        sensors = (
-            0x01 | 0x02 | 0x04 | 0x08  # gyro, accel, mag, baro
-            | 0x20  # GPS
-            | 0x400 | 0x800 | 0x1000 | 0x2000 | 0x4000  # rate, attitude, yaw, z, xy control
-            | 0x8000  # motor outputs
-            | 0x200000  # AHRS
-            | 0x2000000  # battery
-        )
-        prearm = 0x10000000  # MAV_SYS_STATUS_PREARM_CHECK: health bit set = pre-arm checks pass
-        geo = ned_to_geodetic(self.params.origin, self.pos[i])
-        speed_cm_s = int(round(math.hypot(self.vel[i, 0], self.vel[i, 1]) * 100.0))
-        cog = int(round(math.degrees(math.atan2(self.vel[i, 1], self.vel[i, 0])) % 360.0 * 100.0)) % 36000
-        return [
-            (
-                "SYS_STATUS",
-                {
-                    "onboard_control_sensors_present": sensors | prearm,
-                    "onboard_control_sensors_enabled": sensors | prearm,
-                    "onboard_control_sensors_health": sensors | prearm,
-                    "load": 200,
-                    "voltage_battery": 16200,
-                    "current_battery": -1,
-                    "battery_remaining": 100,
-                },
-            ),
-            ("EXTENDED_SYS_STATE", {"vtol_state": 0, "landed_state": int(self.landed_state()[i])}),
-            (
-                "GPS_RAW_INT",
-                {
-                    "time_usec": now_ns // 1000,
-                    "fix_type": 3,
-                    "lat": int(round(geo.lat_deg * 1e7)),
-                    "lon": int(round(geo.lon_deg * 1e7)),
-                    "alt": int(round(geo.alt_m * 1000.0)),
-                    "eph": 80,
-                    "epv": 120,
-                    "vel": min(speed_cm_s, 65534),
-                    "cog": cog if speed_cm_s > 0 else 65535,
-                    "satellites_visible": 16,
-                },
-            ),
-            (
-                "BATTERY_STATUS",
-                {
-                    "id": 0,
-                    "battery_function": 1,  # all flight systems
-                    "type": 3,  # LIPO
-                    "temperature": 32767,  # unknown
-                    "voltages": [16200] + [65535] * 9,
-                    "current_battery": -1,
-                    "current_consumed": -1,
-                    "energy_consumed": -1,
-                    "battery_remaining": 100,
-                },
-            ),
-        ]

@@ -1,6 +1,7 @@
 """The SITL plant process: N simulated PX4 vehicles behind real UDP MAVLink, truth on Zenoh.
 
-One thread, one selector over one nonblocking UDP socket per vehicle:
+One thread, one selector over one nonblocking UDP socket per vehicle (the loop here; socket I/O
+and telemetry packing in sitl_plant.radio; message handling in sitl_plant.dispatch):
 - integration of every vehicle at `rate_hz` (vectorized numpy, fleet.Fleet.step);
 - telemetry at `telemetry_hz`: LOCAL_POSITION_NED, GLOBAL_POSITION_INT and ATTITUDE, framed by
   swarm.mavlink.codec (struct + C CRC, no pymavlink object on the hot path) and sent as one
@@ -28,18 +29,25 @@ import logging
 import math
 import selectors
 import socket
-import struct
 from dataclasses import dataclass, field
 from typing import Any
 
 import msgspec
 import numpy as np
 
-from sitl_plant.fleet import CommandIn, Fleet, FleetParams, Mode
+from sitl_plant.dispatch import DispatchMixin
+from sitl_plant.fleet import Fleet, FleetParams, Mode
+from sitl_plant.initial import grid_positions, initial_conditions
+from sitl_plant.radio import SO_TIMESTAMPNS, RadioMixin
 from swarm.clock import NS_PER_S, Clock, WallClock
-from swarm.errors import ScenarioError, VehicleError
-from swarm.geo import Geodetic, ned_to_geodetic
-from swarm.mavlink import codec
+from swarm.errors import VehicleError
+from swarm.geo import Geodetic
+from swarm.mavlink import codec, signing
+from swarm.mavlink.conventions import (
+    DEFAULT_AGENT_PORT_BASE,
+    DEFAULT_GCS_PORT,
+    DEFAULT_PLANT_PORT_BASE,
+)
 from swarm.messages import FleetCommand, TruthFrame, TruthVehicle
 from swarm.net import keys
 
@@ -49,41 +57,6 @@ _log = logging.getLogger("sitl_plant")
 
 STATUS_TAG = "PLANT_STATUS"
 READY_TAG = "PLANT_READY"
-
-# Hot-path payload layouts (wire order, checked against pymavlink's definitions at import).
-_LOCAL = struct.Struct("<Iffffff")
-_GLOBAL = struct.Struct("<IiiiihhhH")
-_ATTITUDE = struct.Struct("<Iffffff")
-_ID_LOCAL, _ID_GLOBAL, _ID_ATTITUDE = 32, 33, 30
-_CRC_LOCAL = codec.spec(_ID_LOCAL).crc_extra
-_CRC_GLOBAL = codec.spec(_ID_GLOBAL).crc_extra
-_CRC_ATTITUDE = codec.spec(_ID_ATTITUDE).crc_extra
-for _mid, _st in ((_ID_LOCAL, _LOCAL), (_ID_GLOBAL, _GLOBAL), (_ID_ATTITUDE, _ATTITUDE)):
-    if codec.spec(_mid).struct.format.lstrip("<") != _st.format.lstrip("<"):
-        raise VehicleError(f"pymavlink's layout of message {_mid} changed: update sitl_plant.plant")
-
-_SPEC_SETPOINT = codec.spec("SET_POSITION_TARGET_LOCAL_NED")
-_SPEC_COMMAND_LONG = codec.spec("COMMAND_LONG")
-_SPEC_COMMAND_INT = codec.spec("COMMAND_INT")
-_SPEC_PARAM_READ = codec.spec("PARAM_REQUEST_READ")
-_SPEC_PARAM_LIST = codec.spec("PARAM_REQUEST_LIST")
-_SPEC_PARAM_SET = codec.spec("PARAM_SET")
-_SPEC_SET_MODE = codec.spec("SET_MODE")
-# Kernel receive timestamps (Linux SO_TIMESTAMPNS; Python 3.11 does not name the constant).
-_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
-_ANC_SIZE = socket.CMSG_SPACE(16)
-_TIMESPEC = struct.Struct("@qq")
-
-
-def _arrival_ns(ancdata: list[tuple[int, int, bytes]], default: int) -> int:
-    for level, kind, cdata in ancdata:
-        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(cdata) >= 16:
-            sec, nsec = _TIMESPEC.unpack_from(cdata)
-            return sec * NS_PER_S + nsec
-    return default
-
-
-_IGNORED_IDS = frozenset((0, 2, 4, 111, 66, 69, 126))  # heartbeat, time, ping, timesync, streams, manual
 
 
 @dataclass(frozen=True)
@@ -100,9 +73,9 @@ class PlantConfig:
     offboard_loss_s: float = 0.5
     host: str = "127.0.0.1"
     bind: str = "0.0.0.0"
-    agent_port_base: int = 14540
-    plant_port_base: int = 14580
-    gcs_port: int = 14550
+    agent_port_base: int = DEFAULT_AGENT_PORT_BASE
+    plant_port_base: int = DEFAULT_PLANT_PORT_BASE
+    gcs_port: int = DEFAULT_GCS_PORT
     mavlink_key: str | None = None
     seed: int = 0
     grid_spacing_m: float = 5.0
@@ -147,68 +120,6 @@ class PlantConfig:
                 bad("gcs_port", self.gcs_port, f"is one of the plant ports {lo}..{hi}")
 
 
-def grid_positions(n: int, spacing_m: float) -> np.ndarray:
-    """Ground positions (n, e, 0) on a square grid, row by row (north), spaced spacing_m."""
-    cols = math.ceil(math.sqrt(n))
-    idx = np.arange(n)
-    return np.stack([(idx // cols) * spacing_m, (idx % cols) * spacing_m, np.zeros(n)], axis=1)
-
-
-def initial_conditions(cfg: PlantConfig) -> tuple[np.ndarray, np.ndarray]:
-    """(ground positions (n, 3) world NED, headings (n,) rad): explicit, scenario, or grid."""
-    rng = np.random.default_rng(cfg.seed)
-    if cfg.ground_ned_m is not None:
-        ground = np.asarray(cfg.ground_ned_m, dtype=float).reshape(-1, 3)
-        if ground.shape[0] != cfg.vehicles:
-            raise VehicleError(f"{ground.shape[0]} initial positions for {cfg.vehicles} vehicles")
-    elif cfg.scenario is not None:
-        ground, headings = _scenario_initial(cfg.scenario, cfg.vehicles)
-        if cfg.headings_rad is None:
-            return ground, headings
-    else:
-        ground = grid_positions(cfg.vehicles, cfg.grid_spacing_m)
-    if cfg.headings_rad is not None:
-        headings = np.asarray(cfg.headings_rad, dtype=float)
-        if headings.shape != (cfg.vehicles,):
-            raise VehicleError(f"{headings.size} initial headings for {cfg.vehicles} vehicles")
-    else:
-        headings = rng.uniform(-math.pi, math.pi, cfg.vehicles)
-    return ground, headings
-
-
-def _scenario_agent_count(path: str) -> int:
-    return _scenario_initial(path, None)[0].shape[0]
-
-
-def _scenario_initial(path: str, vehicles: int | None) -> tuple[np.ndarray, np.ndarray]:
-    try:
-        from swarm.formation import scenario as scenario_mod
-    except ImportError as exc:
-        raise ScenarioError(f"--scenario {path}: swarm.formation.scenario is not available ({exc})") from None
-    scn = scenario_mod.load_scenario(path)
-    ic = scenario_mod.initial_conditions(scn)
-    if isinstance(ic, tuple):
-        positions, headings = ic[0], ic[1]
-    else:
-        positions = getattr(ic, "positions", None)
-        if positions is None:
-            positions = ic.positions_m
-        headings = getattr(ic, "headings_rad", None)
-        if headings is None:
-            headings = ic.headings
-    pos = np.asarray(positions, dtype=float)
-    if pos.ndim != 2 or pos.shape[1] not in (2, 3):
-        raise ScenarioError(f"--scenario {path}: initial positions have shape {pos.shape}")
-    if pos.shape[1] == 2:
-        pos = np.hstack([pos, np.zeros((pos.shape[0], 1))])
-    pos[:, 2] = 0.0  # vehicles start landed: the [initial] table gives the ground position
-    if vehicles is not None and pos.shape[0] != vehicles:
-        raise ScenarioError(
-            f"--scenario {path} has {pos.shape[0]} agents but --vehicles is {vehicles}"
-        )
-    return pos, np.asarray(headings, dtype=float).reshape(pos.shape[0])
-
-
 @dataclass
 class _Counters:
     values: dict[str, int] = field(default_factory=dict)
@@ -217,7 +128,7 @@ class _Counters:
         self.values[what] = self.values.get(what, 0) + k
 
 
-class Plant:
+class Plant(DispatchMixin, RadioMixin):
     """The process body. `open()` binds everything, `run()` loops until `stop()`."""
 
     def __init__(self, cfg: PlantConfig, clock: Clock | None = None) -> None:
@@ -257,7 +168,7 @@ class Plant:
         self.boot_ns = self.clock.now_ns()
         self.fleet = Fleet(ground, headings, params, self.boot_ns)
         ids = range(1, self.n + 1)
-        key_of = codec.load_keys(cfg.mavlink_key, ids) if cfg.mavlink_key else {}
+        key_of = signing.load_keys(cfg.mavlink_key, ids) if cfg.mavlink_key else {}
         self._signing = [codec.Signing(key_of[i]) if i in key_of else None for i in ids]
         self._packers = [codec.Packer(i, 1, self._signing[i - 1]) for i in ids]
         self._agent_addr = [(self._resolve(i), cfg.agent_port_base + i - 1) for i in ids]
@@ -280,7 +191,7 @@ class Plant:
                 s.setblocking(False)
                 if self._stamped:
                     try:
-                        s.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                        s.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
                     except OSError:
                         self._stamped = False
                 self._socks.append(s)
@@ -445,32 +356,6 @@ class Plant:
             self._advance_to(ts)
             self._handle(i, data, addr, ts)
 
-    # --- receiving -----------------------------------------------------------------------
-    def _read(self, i: int) -> list[tuple[int, bytes, tuple[str, int]]]:
-        """Up to rx_budget datagrams of vehicle i: (arrival ns, data, sender)."""
-        sock = self._socks[i]
-        out: list[tuple[int, bytes, tuple[str, int]]] = []
-        bump = self.counters.bump
-        stamped = self._stamped
-        now = self.clock.now_ns()
-        for _ in range(self.cfg.rx_budget):
-            try:
-                if stamped:
-                    data, anc, _flags, addr = sock.recvmsg(65535, _ANC_SIZE)
-                    ts = _arrival_ns(anc, now)
-                else:
-                    data, addr = sock.recvfrom(65535)
-                    ts = now
-            except (BlockingIOError, InterruptedError):
-                return out
-            except OSError as exc:  # e.g. an ICMP error reported on the socket
-                bump("rx_os_errors")
-                _log.debug("vehicle %d: recvfrom: %r", i + 1, exc)
-                return out
-            out.append((ts, data, addr))
-        bump("rx_budget_exhausted")
-        return out
-
     def _receive(self, i: int) -> None:
         step_ns = self._step_ns
         for ts, data, addr in self._read(i):
@@ -493,234 +378,6 @@ class Plant:
             except Exception as exc:  # a message we mis-handle must not stop the plant
                 bump("handler_errors")
                 _log.warning("vehicle %d: message %d from %s: %r", i + 1, fr.msgid, addr, exc)
-
-    # --- receiving -----------------------------------------------------------------------
-    def _dispatch(self, i: int, fr: codec.Frame, addr: tuple[str, int], now: int) -> None:
-        msgid = fr.msgid
-        fleet = self.fleet
-        sysid = i + 1
-        if msgid == 84:
-            f = _SPEC_SETPOINT.unpack(fr.payload)
-            why = fleet.handle_setpoint(i, f, now)
-            if not why:
-                self.counters.bump("setpoints_accepted")
-            elif why == "wrong_target":
-                self.counters.bump("wrong_target")
-            else:
-                self.counters.bump("setpoints_refused")
-                self.refusals[why] = self.refusals.get(why, 0) + 1
-            return
-        if msgid in (76, 75):
-            is_int = msgid == 75
-            f = (_SPEC_COMMAND_INT if is_int else _SPEC_COMMAND_LONG).unpack(fr.payload)
-            if f["target_system"] not in (0, sysid) or f["target_component"] not in (0, 1):
-                self.counters.bump("wrong_target")
-                return
-            if is_int:
-                params = (f["param1"], f["param2"], f["param3"], f["param4"], float(f["x"]), float(f["y"]), f["z"])
-            else:
-                params = tuple(f[f"param{k}"] for k in range(1, 8))
-            cmd = CommandIn(
-                command=f["command"],
-                params=params,  # type: ignore[arg-type]
-                target_system=f["target_system"],
-                target_component=f["target_component"],
-                source_system=fr.sysid,
-                source_component=fr.compid,
-                is_int=is_int,
-            )
-            was = (bool(fleet.armed[i]), int(fleet.mode[i]))
-            result, reply = fleet.handle_command(i, cmd, now)
-            self.counters.bump("commands")
-            if result != 0:
-                self.counters.bump("commands_refused")
-            pk = self._packers[i]
-            out = [
-                pk.message(
-                    "COMMAND_ACK",
-                    now,
-                    command=cmd.command,
-                    result=result,
-                    target_system=fr.sysid,
-                    target_component=fr.compid,
-                )
-            ]
-            out += [pk.message(name, now, **values) for name, values in reply.messages]
-            self._send_to(i, out, addr)
-            if (bool(fleet.armed[i]), int(fleet.mode[i])) != was:
-                self._send_heartbeat_now(i, now, addr)
-            return
-        if msgid == 20:
-            f = _SPEC_PARAM_READ.unpack(fr.payload)
-            if f["target_system"] != sysid:
-                self.counters.bump("wrong_target")
-                return
-            if f["param_index"] >= 0:
-                msg = fleet.param_by_index(i, f["param_index"])
-            else:
-                msg = fleet.param_value(i, f["param_id"])
-            if msg is None:
-                self.counters.bump("unknown_param")
-                return
-            self._send_to(i, [self._packers[i].message(msg[0], now, **msg[1])], addr)
-            return
-        if msgid == 21:
-            f = _SPEC_PARAM_LIST.unpack(fr.payload)
-            if f["target_system"] not in (0, sysid):
-                self.counters.bump("wrong_target")
-                return
-            pk = self._packers[i]
-            out = []
-            for name in fleet.params_table[i]:
-                msg = fleet.param_value(i, name)
-                if msg is not None:
-                    out.append(pk.message(msg[0], now, **msg[1]))
-            self._send_to(i, out, addr)
-            return
-        if msgid == 23:
-            f = _SPEC_PARAM_SET.unpack(fr.payload)
-            if f["target_system"] != sysid:
-                self.counters.bump("wrong_target")
-                return
-            msg = fleet.param_set(i, f["param_id"], f["param_value"])
-            if msg is None:
-                self.counters.bump("unknown_param")
-                return
-            self._send_to(i, [self._packers[i].message(msg[0], now, **msg[1])], addr)
-            return
-        if msgid == 11:
-            f = _SPEC_SET_MODE.unpack(fr.payload)
-            if f["target_system"] != sysid:
-                self.counters.bump("wrong_target")
-                return
-            custom = f["custom_mode"]
-            was = int(fleet.mode[i])
-            result, _ = fleet.handle_command(
-                i,
-                CommandIn(
-                    command=176,
-                    params=(float(f["base_mode"]), float((custom >> 16) & 0xFF), float((custom >> 24) & 0xFF), 0.0, 0.0, 0.0, 0.0),
-                    target_system=sysid,
-                    target_component=1,
-                    source_system=fr.sysid,
-                    source_component=fr.compid,
-                ),
-                now,
-            )
-            self.counters.bump("commands")
-            if result != 0:
-                self.counters.bump("commands_refused")
-            if int(fleet.mode[i]) != was:
-                self._send_heartbeat_now(i, now, addr)
-            return
-        if msgid in _IGNORED_IDS:
-            return
-        self.counters.bump("ignored_messages")
-
-    # --- sending -------------------------------------------------------------------------
-    def _sendto(self, i: int, data: bytes, addr: tuple[str, int]) -> None:
-        try:
-            self._socks[i].sendto(data, addr)
-        except (BlockingIOError, InterruptedError):
-            self.counters.bump("tx_dropped")
-        except OSError as exc:
-            self.counters.bump("tx_errors")
-            _log.debug("vehicle %d: sendto %s: %r", i + 1, addr, exc)
-
-    def _send_to(self, i: int, frames: list[bytes], addr: tuple[str, int]) -> None:
-        if self.cfg.bundle:
-            if frames:
-                self._sendto(i, b"".join(frames), addr)
-        else:
-            for fr in frames:
-                self._sendto(i, fr, addr)
-
-    def _broadcast(self, i: int, frames: list[bytes]) -> None:
-        """To the vehicle's agent and to the ground station."""
-        self._send_to(i, frames, self._agent_addr[i])
-        if self._gcs_addr is not None:
-            self._send_to(i, frames, self._gcs_addr)
-
-    def _send_heartbeat_now(self, i: int, now: int, requester: tuple[str, int]) -> None:
-        name, values = self.fleet.heartbeat(i)
-        frame = self._packers[i].message(name, now, **values)
-        self._broadcast(i, [frame])
-        if requester != self._agent_addr[i] and requester != self._gcs_addr:
-            self._send_to(i, [frame], requester)
-
-    def _resolve(self, vehicle_id: int) -> str:
-        """The destination of a vehicle's agent: --host, where '{id}' becomes the vehicle id
-        (e.g. 'agent{id}' in docker-compose). Names are resolved here, not on every send; a
-        name that does not resolve yet (its container is not up) is retried at 1 Hz."""
-        name = self.cfg.host.replace("{id}", str(vehicle_id)) if vehicle_id else self.cfg.host
-        if "{id}" in name:
-            name = "127.0.0.1"  # the ground-station port of a per-agent pattern: loopback
-        try:
-            return socket.gethostbyname(name)
-        except OSError:
-            return name
-
-    def _refresh_destinations(self) -> None:
-        if "{id}" not in self.cfg.host and self.cfg.host.replace(".", "").isdigit():
-            return
-        ports = [port for _host, port in self._agent_addr]
-        self._agent_addr = [(self._resolve(i + 1), port) for i, port in enumerate(ports)]
-
-    def _send_slow(self, now: int) -> None:
-        self._refresh_destinations()
-        fleet = self.fleet
-        for i in range(self.n):
-            pk = self._packers[i]
-            msgs = [fleet.heartbeat(i)] + fleet.slow_messages(i, now) + [fleet.home_position(i, now)]
-            self._broadcast(i, [pk.message(name, now, **values) for name, values in msgs])
-
-    def _send_telemetry(self, now: int) -> None:
-        fleet = self.fleet
-        self._ticks += 1
-        pos = fleet.pos
-        vel = fleet.vel
-        local = (pos - fleet.home_ned).tolist()
-        vel_l = vel.tolist()
-        geo = ned_to_geodetic(self.cfg.origin, pos)
-        lat = np.rint(np.atleast_1d(geo.lat_deg) * 1e7).astype(np.int64).tolist()
-        lon = np.rint(np.atleast_1d(geo.lon_deg) * 1e7).astype(np.int64).tolist()
-        alt = np.rint(np.atleast_1d(geo.alt_m) * 1000.0).astype(np.int64).tolist()
-        rel = np.rint((fleet.home_ned[:, 2] - pos[:, 2]) * 1000.0).astype(np.int64).tolist()
-        vcm = np.clip(np.rint(vel * 100.0), -32768, 32767).astype(np.int64).tolist()
-        hdg = (np.rint(np.degrees(fleet.yaw) % 360.0 * 100.0).astype(np.int64) % 36000).tolist()
-        yaw = fleet.yaw.tolist()
-        yaw_rate = fleet.yaw_rate.tolist()
-        tb = fleet.time_boot_ms(now)
-        pack_l, pack_g, pack_a = _LOCAL.pack, _GLOBAL.pack, _ATTITUDE.pack
-        packers = self._packers
-        agent_addr = self._agent_addr
-        gcs = self._gcs_addr
-        socks = self._socks
-        bundle = self.cfg.bundle
-        for i in range(self.n):
-            x, y, z = local[i]
-            vx, vy, vz = vel_l[i]
-            vxc, vyc, vzc = vcm[i]
-            frame = packers[i].frame
-            f1 = frame(_ID_LOCAL, _CRC_LOCAL, pack_l(tb, x, y, z, vx, vy, vz), now)
-            f2 = frame(_ID_GLOBAL, _CRC_GLOBAL, pack_g(tb, lat[i], lon[i], alt[i], rel[i], vxc, vyc, vzc, hdg[i]), now)
-            f3 = frame(_ID_ATTITUDE, _CRC_ATTITUDE, pack_a(tb, 0.0, 0.0, yaw[i], 0.0, 0.0, yaw_rate[i]), now)
-            sock = socks[i]
-            try:
-                if bundle:
-                    data = f1 + f2 + f3
-                    sock.sendto(data, agent_addr[i])
-                    if gcs is not None:
-                        sock.sendto(data, gcs)
-                else:
-                    for data in (f1, f2, f3):
-                        sock.sendto(data, agent_addr[i])
-                        if gcs is not None:
-                            sock.sendto(data, gcs)
-            except (BlockingIOError, InterruptedError):
-                self.counters.bump("tx_dropped")
-            except OSError:
-                self.counters.bump("tx_errors")
 
     # --- zenoh ---------------------------------------------------------------------------
     def _poll_commands(self) -> None:

@@ -19,9 +19,7 @@ import binascii
 import hashlib
 import re
 import struct
-from collections.abc import Iterable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -40,7 +38,6 @@ __all__ = [
     "Packer",
     "Frame",
     "parse_datagram",
-    "load_keys",
 ]
 
 MAGIC_V1 = 0xFE
@@ -355,37 +352,3 @@ def _next_magic(data: bytes, start: int) -> int:
 
 def _bump(errors: dict[str, int], why: str) -> None:
     errors[why] = errors.get(why, 0) + 1
-
-
-def _read_key(path: Path) -> bytes:
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise VehicleError(f"--mavlink-key: cannot read {path}: {exc.strerror}") from None
-    if len(raw) == 32:
-        return raw
-    text = raw.decode("ascii", "replace").strip()
-    if re.fullmatch(r"[0-9a-fA-F]{64}", text):
-        return binascii.unhexlify(text)
-    raise VehicleError(
-        f"--mavlink-key: {path} holds {len(raw)} bytes; a key file holds exactly 32 raw bytes "
-        "or 64 hex digits"
-    )
-
-
-def load_keys(spec_path: str, vehicle_ids: Iterable[int]) -> dict[int, bytes]:
-    """One 32-byte signing key per vehicle from --mavlink-key.
-
-    - a path containing '{id}' (e.g. keys/vehicle_{id}.key): one file per vehicle id;
-    - a directory: the file vehicle_<id>.key in it for each vehicle;
-    - a file: the same key for every vehicle.
-    A key file holds 32 raw bytes or 64 hex digits (whitespace allowed around them).
-    """
-    ids = list(vehicle_ids)
-    if "{id}" in spec_path:
-        return {i: _read_key(Path(spec_path.replace("{id}", str(i)))) for i in ids}
-    path = Path(spec_path)
-    if path.is_dir():
-        return {i: _read_key(path / f"vehicle_{i}.key") for i in ids}
-    key = _read_key(path)
-    return {i: key for i in ids}

@@ -1,4 +1,4 @@
-"""Security material for a fleet: Zenoh credentials + access control, TLS, MAVLink signing keys.
+"""Security material for a fleet: Zenoh credentials + access control, TLS.
 
 Zenoh (`swarm run --secure`): one `swarm router` holds the access control list (ACL) and the
 user/password dictionary; every process is a Zenoh *client* of that router with its own
@@ -21,10 +21,7 @@ wrong password cannot open a session at all. With `tls=True` the router listens 
 only and clients check its certificate against the fleet's own CA (confidentiality and
 router authentication across hosts); identities still come from user/password.
 
-MAVLink signing keys: `make_mavlink_keys(directory, n)` writes `vehicle_<i>.key` (32 random
-raw bytes, mode 0600) for i = 1..n; pass the directory as `--mavlink-key DIR` to the plant
-and `--mavlink-key DIR/vehicle_<i>.key` to agent i (the plant also accepts 64 hex digits and a
-path template `keys/vehicle_{id}.key`).
+MAVLink signing keys are the MAVLink room's: swarm.mavlink.signing.
 """
 
 from __future__ import annotations
@@ -42,7 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from swarm.errors import SwarmError, TransportError, VehicleError
+from swarm.errors import SwarmError, TransportError
 from swarm.net import keys
 
 __all__ = [
@@ -56,16 +53,11 @@ __all__ = [
     "router_config",
     "client_config",
     "write_secure_configs",
-    "MAVLINK_KEY_BYTES",
-    "mavlink_key_path",
-    "make_mavlink_keys",
-    "load_mavlink_key",
     "main",
 ]
 
 ROUTER = "router"
 OBSERVERS = ("recorder", "launcher")  # read-only identities
-MAVLINK_KEY_BYTES = 32
 
 # Message kinds of the Zenoh 1.x ACL (access_control/rules/messages).
 _READ_INGRESS = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]
@@ -416,63 +408,14 @@ def _endpoint_hosts(*endpoints: str) -> tuple[str, ...]:
     return tuple(dict.fromkeys(h for h in hosts if h not in ("0.0.0.0", "::", "")))
 
 
-# --- MAVLink 2 signing keys ---------------------------------------------------------------
-
-
-def mavlink_key_path(directory: str | Path, vehicle_id: int) -> Path:
-    """Where vehicle `vehicle_id`'s key lives in a key directory (the plant's convention)."""
-    return Path(directory) / f"vehicle_{int(vehicle_id)}.key"
-
-
-def make_mavlink_keys(directory: str | Path, n: int) -> list[Path]:
-    """One fresh random 32-byte signing key per vehicle 1..n: DIR/vehicle_<i>.key, mode 0600.
-
-    The plant takes the directory (`--mavlink-key DIR`), agent i its own file
-    (`--mavlink-key DIR/vehicle_<i>.key`). Keys differ per vehicle, so a key leaked from one
-    agent cannot command another vehicle.
-    """
-    if n < 1:
-        raise VehicleError(f"make_mavlink_keys: need at least one vehicle, got n={n}")
-    out = Path(directory)
-    out.mkdir(parents=True, exist_ok=True)
-    os.chmod(out, 0o700)
-    paths = []
-    for i in range(1, n + 1):
-        path = mavlink_key_path(out, i)
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(secrets.token_bytes(MAVLINK_KEY_BYTES))
-        os.chmod(path, 0o600)
-        paths.append(path)
-    return paths
-
-
-def load_mavlink_key(path: str | Path) -> bytes:
-    """A signing key file: exactly 32 raw bytes, or 64 hex digits (surrounding whitespace ok)."""
-    path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise VehicleError(f"MAVLink key {path}: {exc.strerror}") from None
-    if len(raw) == MAVLINK_KEY_BYTES:
-        return raw
-    text = raw.strip()
-    if len(text) == 2 * MAVLINK_KEY_BYTES:
-        try:
-            return bytes.fromhex(text.decode("ascii"))
-        except (UnicodeDecodeError, ValueError):
-            pass
-    raise VehicleError(
-        f"MAVLink key {path} holds {len(raw)} bytes; a key file holds exactly 32 raw bytes "
-        "or 64 hex digits"
-    )
-
-
 # --- command line --------------------------------------------------------------------------
 
 
 def main(argv: list[str]) -> int:
-    """python -m swarm.net.security zenoh|mavlink ...: write a fleet's security material."""
+    """python -m swarm.net.security zenoh ...: write a fleet's Zenoh security material.
+
+    (MAVLink signing keys: python -m swarm.mavlink.signing DIR --vehicles N.)
+    """
     parser = argparse.ArgumentParser(prog="python -m swarm.net.security", description=main.__doc__)
     sub = parser.add_subparsers(dest="what", required=True)
     z = sub.add_parser("zenoh", help="router config + user dictionary + one client config each")
@@ -485,21 +428,14 @@ def main(argv: list[str]) -> int:
     z.add_argument(
         "--relative-to", type=Path, default=None, help="write paths relative to this directory"
     )
-    k = sub.add_parser("mavlink", help="one signing key per vehicle")
-    k.add_argument("directory", type=Path)
-    k.add_argument("--vehicles", type=int, required=True)
     args = parser.parse_args(argv)
     try:
-        if args.what == "zenoh":
-            paths = write_secure_configs(
-                args.directory, args.fleet, args.agents, args.endpoint, args.tls,
-                listen_endpoint=args.listen, relative_to=args.relative_to,
-            )
-            for name, path in paths.items():
-                print(f"{name:<10} {path}")
-        else:
-            for path in make_mavlink_keys(args.directory, args.vehicles):
-                print(path)
+        paths = write_secure_configs(
+            args.directory, args.fleet, args.agents, args.endpoint, args.tls,
+            listen_endpoint=args.listen, relative_to=args.relative_to,
+        )
+        for name, path in paths.items():
+            print(f"{name:<10} {path}")
     except SwarmError as exc:
         print(f"swarm.net.security: {exc}", file=sys.stderr)
         return 1

@@ -1,0 +1,251 @@
+"""Commanding a vehicle: setpoints, COMMAND_LONG with its acknowledgement, and the procedures
+(arm, modes, take-off, hold, land) each autopilot wants, from swarm.mavlink.autopilot.
+
+`VehicleCommands` is the sending half of VehicleLink (swarm.mavlink.link), which holds the
+connection, the reader and the acknowledgements this half waits for.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from swarm import geo
+from swarm.errors import VehicleError
+from swarm.mavlink.autopilot import Autopilot
+from swarm.mavlink.conventions import (
+    CMD_COMPONENT_ARM_DISARM,
+    CMD_DO_SET_MODE,
+    CMD_NAV_LAND,
+    CMD_NAV_TAKEOFF,
+    CMD_REQUEST_MESSAGE,
+    MAV_FRAME_BODY_NED,
+    MAV_RESULT,
+    VELOCITY_YAW_RATE_MASK,
+    command_name,
+    frame_name,
+    result_name,
+)
+from swarm.mavlink.timesync import OriginEstimate
+
+__all__ = ["VehicleCommands", "send_velocity_target"]
+
+_ACCEPTED = MAV_RESULT["ACCEPTED"]
+_IN_PROGRESS = MAV_RESULT["IN_PROGRESS"]
+_MSG_ID_HOME_POSITION = 242
+
+
+def send_velocity_target(
+    mav: Any,
+    target_system: int,
+    target_component: int,
+    velocity_m_s: Sequence[float],
+    *,
+    frame: int = MAV_FRAME_BODY_NED,
+    type_mask: int = VELOCITY_YAW_RATE_MASK,
+    yaw_rad: float = 0.0,
+    yaw_rate_rad_s: float = 0.0,
+    time_boot_ms: int = 0,
+) -> None:
+    """One SET_POSITION_TARGET_LOCAL_NED velocity setpoint through a pymavlink MAVLink object."""
+    vx, vy, vz = (float(v) for v in velocity_m_s)
+    mav.set_position_target_local_ned_send(
+        time_boot_ms,
+        target_system,
+        target_component,
+        frame,
+        type_mask,
+        0.0,
+        0.0,
+        0.0,
+        vx,
+        vy,
+        vz,
+        0.0,
+        0.0,
+        0.0,
+        yaw_rad,
+        yaw_rate_rad_s,
+    )
+
+
+class VehicleCommands:
+    """Sending to the vehicle (mixed into VehicleLink, whose state these attributes are)."""
+
+    _conn: Any
+    _cond: threading.Condition
+    _send_lock: threading.Lock
+    _acks: dict[int, tuple[int, int, int]]
+    _ack_counter: int
+    _local: Any
+    _origin: OriginEstimate
+    _system_id: int | None
+    _component_id: int
+    name: str
+    origin: geo.Geodetic | None
+
+    def _flown(self) -> Autopilot:
+        raise NotImplementedError  # VehicleLink's
+
+    def heartbeat_age_s(self) -> float:
+        raise NotImplementedError  # VehicleLink's
+
+    def _require_open(self) -> None:
+        if self._conn is None:
+            raise VehicleError(f"{self.name}: the link is not open")
+
+    def _send(self, method: str, *args: Any) -> None:
+        conn = self._conn
+        if conn is None:
+            return
+        with self._send_lock:
+            getattr(conn.mav, method)(*args)
+
+    def _target(self) -> tuple[int, int]:
+        if self._system_id is None:
+            raise VehicleError(f"{self.name}: no heartbeat yet (call wait_heartbeat first)")
+        return self._system_id, self._component_id
+
+    def send_velocity_body(self, velocity_body_m_s: Sequence[float]) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED in the autopilot's body frame, velocity + zero yaw rate.
+
+        Body frames rotate by the heading only: x forward, y right, z down (m/s). PX4 gets
+        MAV_FRAME_BODY_NED, ArduPilot MAV_FRAME_BODY_OFFSET_NED (the same axes).
+        """
+        autopilot = self._flown()
+        self.send_velocity(velocity_body_m_s, frame=autopilot.setpoint_frame)
+
+    def send_velocity(self, velocity_m_s: Sequence[float], *, frame: int) -> None:
+        """A velocity setpoint in `frame` (one the autopilot accepts, else VehicleError naming it)."""
+        vx, vy, vz = (float(v) for v in velocity_m_s)
+        if not all(math.isfinite(v) for v in (vx, vy, vz)):
+            raise VehicleError(f"{self.name}: refusing a non-finite velocity ({vx}, {vy}, {vz})")
+        autopilot = self._flown()
+        if frame not in autopilot.accepted_frames:
+            accepted = ", ".join(frame_name(f) for f in sorted(autopilot.accepted_frames))
+            raise VehicleError(
+                f"{self.name}: {autopilot.label} does not take velocity setpoints in"
+                f" {frame_name(frame)} ({frame}); it accepts {accepted}"
+                + (" (any other frame makes it stop)" if autopilot.takeoff_by_command else "")
+            )
+        system, component = self._target()
+        boot_ms = int(self._local.time_boot_ms) if self._local is not None else 0
+        conn = self._conn
+        if conn is None:
+            return
+        with self._send_lock:
+            send_velocity_target(
+                conn.mav, system, component, (vx, vy, vz),
+                frame=frame, type_mask=autopilot.setpoint_mask, time_boot_ms=boot_ms,
+            )
+
+    def command_long(
+        self,
+        command: int,
+        params: Sequence[float] = (),
+        *,
+        timeout_s: float = 0.5,
+        retries: int = 3,
+        in_progress_timeout_s: float = 5.0,
+    ) -> int:
+        """Send COMMAND_LONG and wait for its COMMAND_ACK; returns MAV_RESULT_ACCEPTED.
+
+        Re-sends (confirmation + 1) after each timeout. Raises VehicleError naming the command
+        and the result when the vehicle refuses, or when it never answers.
+        """
+        self._require_open()
+        system, component = self._target()
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        for attempt in range(retries + 1):
+            with self._cond:
+                baseline = self._ack_counter
+            self._send("command_long_send", system, component, command, attempt, *p)
+            deadline = time.monotonic() + timeout_s
+            with self._cond:
+                while True:
+                    got = self._acks.get(command)
+                    if got is not None and got[2] > baseline:
+                        result = got[0]
+                        if result == _IN_PROGRESS:
+                            baseline = got[2]
+                            deadline = time.monotonic() + in_progress_timeout_s
+                        elif result == _ACCEPTED:
+                            return result
+                        else:
+                            raise VehicleError(
+                                f"{self.name} refused {command_name(command)}: {result_name(result)}",
+                                result=result,
+                                command=command,
+                            )
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        break
+                    self._cond.wait(min(left, 0.05))
+        raise VehicleError(
+            f"{self.name} did not acknowledge {command_name(command)} "
+            f"({retries + 1} attempts, {timeout_s:g} s each; heartbeat age {self.heartbeat_age_s():.1f} s)",
+            command=command,
+        )
+
+    def request_message(self, message_id: int) -> None:
+        """MAV_CMD_REQUEST_MESSAGE, fire and forget (the message itself is the answer)."""
+        system, component = self._target()
+        self._send(
+            "command_long_send", system, component, CMD_REQUEST_MESSAGE, 0,
+            float(message_id), 0, 0, 0, 0, 0, 0,
+        )
+
+    def request_origin(self) -> None:
+        if self._origin.reported is None:
+            self.request_message(_MSG_ID_HOME_POSITION)
+
+    def arm(self, **kw: Any) -> None:
+        self.command_long(CMD_COMPONENT_ARM_DISARM, [1.0], **kw)
+
+    def disarm(self, **kw: Any) -> None:
+        self.command_long(CMD_COMPONENT_ARM_DISARM, [0.0], **kw)
+
+    def set_mode(self, custom_mode: int, **kw: Any) -> None:
+        """MAV_CMD_DO_SET_MODE with a custom mode of the vehicle's autopilot."""
+        params = self._flown().set_mode_params(custom_mode)
+        self.command_long(CMD_DO_SET_MODE, list(params), **kw)
+
+    def set_mode_offboard(self, **kw: Any) -> None:
+        """Switch to the setpoint mode: OFFBOARD (PX4 refuses unless setpoints stream) or GUIDED."""
+        self.set_mode(self._flown().setpoint_mode, **kw)
+
+    def start_offboard(self, stream_s: float = 1.0, rate_hz: float = 20.0) -> None:
+        """Stream zero velocity setpoints for stream_s, then switch to the setpoint mode (blocking).
+
+        ArduPilot takes GUIDED first (it ignores setpoints in any other mode), then the stream.
+        """
+        autopilot = self._flown()
+        if not autopilot.stream_before_switch:
+            self.set_mode_offboard()
+        end = time.monotonic() + stream_s
+        while time.monotonic() < end:
+            self.send_velocity_body((0.0, 0.0, 0.0))
+            time.sleep(1.0 / rate_hz)
+        self.send_velocity_body((0.0, 0.0, 0.0))
+        if autopilot.stream_before_switch:
+            self.set_mode_offboard()
+
+    def takeoff(self, altitude_m: float, **kw: Any) -> None:
+        """MAV_CMD_NAV_TAKEOFF to altitude_m above home (ArduPilot: armed, in GUIDED)."""
+        if self._flown().takeoff_by_command:
+            alt = float(altitude_m)  # ArduCopter: param7 is metres above home
+        else:
+            origin = self.origin  # PX4: param7 is AMSL
+            alt = float(origin.alt_m) + float(altitude_m) if origin is not None else math.nan
+        self.command_long(CMD_NAV_TAKEOFF, [0, 0, 0, math.nan, math.nan, math.nan, alt], **kw)
+
+    def hold(self, **kw: Any) -> None:
+        """Stop and keep the position: PX4 Hold (AUTO.LOITER), ArduPilot BRAKE."""
+        self.set_mode(self._flown().hold_mode, **kw)
+
+    def land(self, **kw: Any) -> None:
+        """MAV_CMD_NAV_LAND at the current position."""
+        self.command_long(CMD_NAV_LAND, [0, 0, 0, math.nan, math.nan, math.nan, math.nan], **kw)

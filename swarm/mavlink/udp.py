@@ -1,0 +1,240 @@
+"""The bridge's UDP endpoint: its own socket reading, foreign-traffic filtering, a fixed destination.
+
+pymavlink's udpin sockets answer every address they have heard from; that is right for PX4 (it
+sends from the port it listens on) but wrong for a sender whose source port is not its
+listening port, so `FixedDestination` pins every outgoing packet to one address, sent from the
+bound socket.
+
+Foreign traffic (anyone can send to the agent's port): the endpoint reads the socket itself
+(1 MB receive buffer) and parses each datagram on its own, so a truncated or garbled datagram
+cannot swallow the next one. Once the vehicle's first HEARTBEAT arrived (the link calls
+`lock_address`), datagrams from any other address are dropped unparsed (a flood costs a
+recvfrom each, not a parse); the endpoint moves to a new address only after the vehicle's
+address has been silent for `relock_after_s` and a valid autopilot HEARTBEAT of the same system
+id comes from it. Drops are counted on the link's LinkStats (foreign_address, bad_data).
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import select
+import socket
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+from swarm.clock import Clock
+from swarm.errors import VehicleError
+
+__all__ = ["UdpEndpoint", "FixedDestination", "check_port_free", "RCVBUF_BYTES", "BATCH"]
+
+_log = logging.getLogger(__name__)
+
+RCVBUF_BYTES = 1 << 20
+BATCH = 512  # datagrams read per wake-up before the reader sends its own heartbeat
+_HEADER_LEN_V1 = 6  # pymavlink's parser starts every frame expecting this + 2 bytes
+
+
+def check_port_free(connection: str, name: str) -> None:
+    """Refuse a udpin: port that another socket holds.
+
+    pymavlink binds udpin sockets with SO_REUSEADDR, so a second agent on the same port would
+    bind too and silently take the vehicle's packets from the first. A plain bind (without
+    SO_REUSEADDR) fails while any other socket holds the port.
+    """
+    if not connection.startswith("udpin:"):
+        return
+    host, _, port = connection[len("udpin:"):].rpartition(":")
+    if not port.isdigit():
+        return
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.bind((host or "0.0.0.0", int(port)))
+    except OSError as exc:
+        raise VehicleError(
+            f"{name}: UDP port {port} is taken ({exc.strerror}): is another agent of"
+            " this vehicle running?"
+        ) from None
+    finally:
+        probe.close()
+
+
+class FixedDestination:
+    """Writes through the link's bound UDP socket to one fixed address (pymavlink's mav.file)."""
+
+    def __init__(self, sock: Any, address: tuple[str, int], stats: Any) -> None:
+        self._sock = sock
+        self._address = address
+        self._stats = stats
+
+    def write(self, buf: bytes) -> None:
+        try:
+            self._sock.sendto(buf, self._address)
+            self._stats.sent += 1
+        except OSError:
+            pass  # UDP: an unreachable vehicle shows up as missing heartbeats, not as send errors
+
+
+class UdpEndpoint:
+    """Reads a pymavlink UDP connection's socket datagram by datagram (see the module doc).
+
+    conn: the open pymavlink mavudp; stats: the link's LinkStats (bad_data, foreign_address are
+    counted on it); send_lock: the lock the link holds around pymavlink's write (the client set
+    changes under it); name: how errors and logs name the vehicle.
+    """
+
+    def __init__(
+        self,
+        conn: Any,
+        stats: Any,
+        send_lock: threading.Lock,
+        name: Callable[[], str],
+        relock_after_s: float = 3.0,
+    ) -> None:
+        self.conn = conn
+        self.sock = conn.port
+        self.stats = stats
+        self.relock_after_s = relock_after_s
+        self._send_lock = send_lock
+        self._name = name
+        self._vehicle_addr: tuple[str, int] | None = None
+        self._vehicle_seen = 0.0  # time.monotonic() of the vehicle address's last datagram
+        self.rcvbuf_bytes = 0
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
+            self.rcvbuf_bytes = self.sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        except OSError as exc:
+            _log.warning("%s: cannot enlarge the UDP receive buffer: %r", name(), exc)
+
+    @property
+    def vehicle_address(self) -> tuple[str, int] | None:
+        """The UDP address the vehicle sends from (None until its first heartbeat)."""
+        return self._vehicle_addr
+
+    def run(
+        self,
+        stop: threading.Event,
+        clock: Clock,
+        deliver: Callable[[Any, int, tuple[str, int]], None],
+        is_vehicle_heartbeat: Callable[[Any], bool],
+        idle: Callable[[], None],
+    ) -> None:
+        """Read until `stop`: every parsed message goes to deliver(msg, recv_ns, addr); idle()
+        runs after each wake-up (the link's own heartbeat)."""
+        sock = self.sock
+        buf = bytearray(65536)
+        view = memoryview(buf)
+        while not stop.is_set():
+            try:
+                ready, _, _ = select.select([sock], [], [], 0.05)
+                for _ in range(BATCH if ready else 0):
+                    try:
+                        n, addr = sock.recvfrom_into(buf)
+                    except (BlockingIOError, InterruptedError):
+                        break
+                    except OSError as exc:
+                        if exc.errno == errno.ECONNREFUSED:  # an ICMP error (udpbcast connects)
+                            continue
+                        raise
+                    self._datagram(view[:n], addr, clock.now_ns(), deliver, is_vehicle_heartbeat)
+            except Exception as exc:  # the reader must survive anything a datagram does
+                self.stats.bad_data += 1
+                self.stats.bad_data_reason = repr(exc)[:200]
+            idle()
+
+    def _datagram(
+        self,
+        data: memoryview,
+        addr: tuple[str, int],
+        recv_ns: int,
+        deliver: Callable[[Any, int, tuple[str, int]], None],
+        is_vehicle_heartbeat: Callable[[Any], bool],
+    ) -> None:
+        """One UDP datagram: filtered by its source address, then parsed on its own."""
+        vehicle = self._vehicle_addr
+        now = time.monotonic()
+        relock = False
+        if vehicle is not None:
+            if addr == vehicle:
+                self._vehicle_seen = now
+            elif now - self._vehicle_seen < self.relock_after_s:
+                self.stats.foreign_address += 1
+                return
+            else:
+                relock = True  # the vehicle went silent: is this it, from a new address?
+        msgs = self.parse_datagram(bytes(data))
+        if relock:
+            if not any(is_vehicle_heartbeat(m) for m in msgs):
+                self.stats.foreign_address += 1
+                return
+            _log.warning("%s: now sends from %s:%d (was %s:%d)", self._name(), *addr, *vehicle)
+            self.lock_address(addr)
+        elif vehicle is None:
+            self._remember_client(addr)
+        conn = self.conn
+        for msg in msgs:
+            if msg.get_type() != "BAD_DATA":
+                conn.post_message(msg)
+            deliver(msg, recv_ns, addr)
+
+    def parse_datagram(self, data: bytes) -> list[Any]:
+        """Every message of one datagram, parsed from an empty parser.
+
+        A frame that does not end inside the datagram (truncated, or a bogus header whose length
+        runs past the end) is skipped one byte at a time, so frames behind it still parse; the
+        datagram then counts once as bad data.
+        """
+        mav = self.conn.mav
+        msgs: list[Any] = []
+        damaged = 0
+        try:
+            chunk = data
+            while True:
+                msg = mav.parse_char(chunk)
+                chunk = b""
+                if msg is None:
+                    if mav.buf_len() == 0:
+                        break
+                    damaged = damaged or mav.buf_len()
+                    mav.buf_index += 1  # resynchronise past this frame's start byte
+                    mav.expected_length = _HEADER_LEN_V1 + 2
+                    mav.have_prefix_error = False
+                elif not (damaged and msg.get_type() == "BAD_DATA"):  # resync noise: counted once
+                    msgs.append(msg)
+            if damaged:
+                self.stats.bad_data += 1
+                self.stats.bad_data_reason = f"incomplete frame ({damaged} bytes left in a datagram)"
+        except Exception as exc:  # pymavlink raises more than MAVError on hostile input
+            self.stats.bad_data += 1
+            self.stats.bad_data_reason = repr(exc)[:200]
+        finally:
+            mav.buf = bytearray()
+            mav.buf_index = 0
+            mav.expected_length = _HEADER_LEN_V1 + 2
+            mav.have_prefix_error = False
+        return msgs
+
+    def _remember_client(self, addr: tuple[str, int]) -> None:
+        # What pymavlink's own recv() does, so its write() answers as before the vehicle is known.
+        conn = self.conn
+        if conn.udp_server:
+            if addr not in conn.clients:
+                with self._send_lock:
+                    conn.clients.add(addr)
+            conn.clients_last_alive[addr] = time.time()
+        elif conn.broadcast:
+            conn.last_address = addr
+
+    def lock_address(self, addr: tuple[str, int]) -> None:
+        """From now on only `addr` is the vehicle; without a fixed destination, replies go only there too."""
+        self._vehicle_addr = addr
+        self._vehicle_seen = time.monotonic()
+        conn = self.conn
+        with self._send_lock:
+            if conn.udp_server:
+                conn.clients = {addr}
+                conn.clients_last_alive = {addr: time.time()}
+            elif conn.broadcast:
+                conn.last_address = addr
