@@ -20,6 +20,8 @@ from pymavlink import mavutil  # noqa: E402
 
 from sitl_plant.plant import READY_TAG, STATUS_TAG  # noqa: E402
 from swarm import process  # noqa: E402
+from swarm.mavlink.commands import send_velocity_target  # noqa: E402
+from swarm.mavlink.conventions import VELOCITY_MASK  # noqa: E402
 
 __all__ = ["PlantProcess", "MavClient", "tagged_lines", "udp_ports_free", "free_udp_base"]
 
@@ -226,29 +228,21 @@ class MavClient:
         vy: float,
         vz: float,
         frame: int = mavlink.MAV_FRAME_BODY_NED,
-        mask: int = 3527,
+        mask: int = VELOCITY_MASK,
         yaw: float = 0.0,
         yaw_rate: float = 0.0,
         target_system: int | None = None,
     ) -> int:
         """Send one velocity setpoint; returns the send time (wall clock ns)."""
-        self.conn.mav.set_position_target_local_ned_send(
-            0,
+        send_velocity_target(
+            self.conn.mav,
             self.target if target_system is None else target_system,
             1,
-            frame,
-            mask,
-            0.0,
-            0.0,
-            0.0,
-            vx,
-            vy,
-            vz,
-            0.0,
-            0.0,
-            0.0,
-            yaw,
-            yaw_rate,
+            (vx, vy, vz),
+            frame=frame,
+            type_mask=mask,
+            yaw_rad=yaw,
+            yaw_rate_rad_s=yaw_rate,
         )
         return time.time_ns()
 

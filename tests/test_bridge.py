@@ -13,19 +13,13 @@ from support import PY, free_port_base, wait_for
 
 from swarm import geo
 from swarm.errors import VehicleError
-from swarm.mavlink.link import (
-    PX4_HOLD,
-    PX4_OFFBOARD,
-    BootClockMap,
-    OriginEstimate,
-    VehicleLink,
-    default_connection,
-    default_out,
-    load_key,
-    mavlink,
-    parse_out,
-    px4_mode_name,
-)
+from swarm.mavlink.conventions import default_connection, default_out, parse_out
+from swarm.mavlink.link import VehicleLink, mavlink
+from swarm.mavlink.px4 import HOLD as PX4_HOLD
+from swarm.mavlink.px4 import OFFBOARD as PX4_OFFBOARD
+from swarm.mavlink.px4 import mode_name as px4_mode_name
+from swarm.mavlink.signing import load_key
+from swarm.mavlink.timesync import BootClockMap, OriginEstimate
 
 N_VEHICLES = 5
 

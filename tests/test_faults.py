@@ -498,7 +498,9 @@ def test_agent_sigkill_holds_then_rejoins_the_mission(ff: FaultFleet) -> None:
 
 def _wait_hold_heartbeat(port: int, vehicle: int, timeout_s: float) -> tuple[int, str]:
     """Listen on a dead agent's MAVLink port until the vehicle's HEARTBEAT says HOLD."""
-    from swarm.mavlink.link import PX4_HOLD, px4_mode_name  # noqa: I001  (sets MAVLINK20 first)
+    from swarm.mavlink.link import mavlink as _mavlink  # noqa: I001, F401  (sets MAVLINK20 first)
+    from swarm.mavlink.px4 import HOLD as PX4_HOLD
+    from swarm.mavlink.px4 import mode_name as px4_mode_name
     from pymavlink import mavutil
 
     conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250)

@@ -191,7 +191,8 @@ def _neighbours(h: FleetHarness, agent: int) -> set[int]:
 
 def mavlink_garbage(rng: random.Random) -> dict[str, Callable[[], bytes]]:
     """Makers of bad datagrams for vehicle 1's telemetry port, by kind."""
-    from swarm.mavlink.link import PX4_OFFBOARD  # noqa: I001  (sets MAVLINK20 first)
+    from swarm.mavlink.link import mavlink as _mavlink  # noqa: I001, F401  (sets MAVLINK20 first)
+    from swarm.mavlink.px4 import OFFBOARD as PX4_OFFBOARD
     from pymavlink import mavutil
 
     vehicle = mavutil.mavlink.MAVLink(None, srcSystem=1, srcComponent=1)

@@ -1,5 +1,5 @@
 """MAVLink 2 signing between each agent and its own vehicle, against the real plant process
-over UDP: per-vehicle keys from swarm.net.security.make_mavlink_keys; setpoints signed with the
+over UDP: per-vehicle keys from swarm.mavlink.signing.make_keys; setpoints signed with the
 wrong key (or another vehicle's key), unsigned, replayed, or with an old timestamp are refused
 and counted by reason; telemetry is signed with the vehicle's own key."""
 
@@ -18,7 +18,7 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink: signing needs MAVLi
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from swarm.errors import VehicleError  # noqa: E402
-from swarm.net import security  # noqa: E402
+from swarm.mavlink import signing  # noqa: E402
 
 _EPOCH_2015_S = 1_420_070_400
 _ONE_MINUTE = 60 * 100_000  # signing time is in 10 us units
@@ -62,35 +62,33 @@ class Sender:
 
 
 def test_make_mavlink_keys_writes_private_distinct_32_byte_keys(tmp_path):
-    paths = security.make_mavlink_keys(tmp_path / "keys", 4)
+    paths = signing.make_keys(tmp_path / "keys", 4)
     assert paths == [tmp_path / "keys" / f"vehicle_{i}.key" for i in range(1, 5)]
-    assert paths == [security.mavlink_key_path(tmp_path / "keys", i) for i in range(1, 5)]
+    assert paths == [signing.key_path(tmp_path / "keys", i) for i in range(1, 5)]
     assert stat.S_IMODE((tmp_path / "keys").stat().st_mode) == 0o700
-    keys = [security.load_mavlink_key(p) for p in paths]
+    keys = [signing.load_key(p) for p in paths]
     assert all(len(k) == 32 for k in keys) and len(set(keys)) == 4
     for p in paths:
         assert stat.S_IMODE(p.stat().st_mode) == 0o600
-        assert p.read_bytes() == security.load_mavlink_key(p)
-    again = security.make_mavlink_keys(tmp_path / "keys", 4)  # a new call: new keys
-    assert [security.load_mavlink_key(p) for p in again] != keys
+        assert p.read_bytes() == signing.load_key(p)
+    again = signing.make_keys(tmp_path / "keys", 4)  # a new call: new keys
+    assert [signing.load_key(p) for p in again] != keys
     # The plant reads the same files through its own loader (the shared convention).
-    from swarm.mavlink.codec import load_keys
-
-    by_vehicle = load_keys(str(tmp_path / "keys"), [1, 2, 3, 4])
-    assert [by_vehicle[i] for i in range(1, 5)] == [security.load_mavlink_key(p) for p in again]
+    by_vehicle = signing.load_keys(str(tmp_path / "keys"), [1, 2, 3, 4])
+    assert [by_vehicle[i] for i in range(1, 5)] == [signing.load_key(p) for p in again]
 
 
 def test_load_mavlink_key_accepts_hex_and_names_a_bad_file(tmp_path):
     key = bytes(range(32))
     (tmp_path / "hex.key").write_text(key.hex().upper() + "\n")
-    assert security.load_mavlink_key(tmp_path / "hex.key") == key
+    assert signing.load_key(tmp_path / "hex.key") == key
     (tmp_path / "short.key").write_bytes(b"x" * 31)
     with pytest.raises(VehicleError, match="short.key holds 31 bytes"):
-        security.load_mavlink_key(tmp_path / "short.key")
+        signing.load_key(tmp_path / "short.key")
     with pytest.raises(VehicleError, match="missing.key"):
-        security.load_mavlink_key(tmp_path / "missing.key")
+        signing.load_key(tmp_path / "missing.key")
     with pytest.raises(VehicleError, match="at least one vehicle"):
-        security.make_mavlink_keys(tmp_path / "none", 0)
+        signing.make_keys(tmp_path / "none", 0)
 
 
 @pytest.fixture
@@ -98,8 +96,8 @@ def signed_plant(tmp_path):
     """A 2-vehicle plant with per-vehicle keys; yields (plant, keys, agent port base, plant port base)."""
     from sitl_plant.testing import PlantProcess
 
-    key_paths = security.make_mavlink_keys(tmp_path / "keys", 2)
-    keys = [security.load_mavlink_key(p) for p in key_paths]
+    key_paths = signing.make_keys(tmp_path / "keys", 2)
+    keys = [signing.load_key(p) for p in key_paths]
     agent_base, plant_base = free_port_base(2), None
     while plant_base is None or abs(plant_base - agent_base) < 2:
         plant_base = free_port_base(2)

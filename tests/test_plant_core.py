@@ -27,7 +27,7 @@ from sitl_plant.plant import Plant, PlantConfig, grid_positions  # noqa: E402
 from swarm.clock import NS_PER_S, ManualClock  # noqa: E402
 from swarm.errors import VehicleError  # noqa: E402
 from swarm.geo import geodetic_to_ned  # noqa: E402
-from swarm.mavlink import codec  # noqa: E402
+from swarm.mavlink import codec, signing  # noqa: E402
 from swarm.messages import TruthFrame, decode  # noqa: E402
 
 KEY = bytes(range(32))
@@ -128,18 +128,18 @@ def test_signing_rejects_unsigned_wrong_key_replay_and_old_streams():
 def test_load_keys_file_hex_directory_and_template(tmp_path):
     raw = tmp_path / "all.key"
     raw.write_bytes(KEY)
-    assert codec.load_keys(str(raw), [1, 2]) == {1: KEY, 2: KEY}
+    assert signing.load_keys(str(raw), [1, 2]) == {1: KEY, 2: KEY}
     d = tmp_path / "keys"
     d.mkdir()
     for i in (1, 2):
         (d / f"vehicle_{i}.key").write_text(bytes([i] * 32).hex() + "\n")
-    assert codec.load_keys(str(d), [1, 2]) == {1: bytes([1] * 32), 2: bytes([2] * 32)}
-    assert codec.load_keys(str(d / "vehicle_{id}.key"), [2]) == {2: bytes([2] * 32)}
+    assert signing.load_keys(str(d), [1, 2]) == {1: bytes([1] * 32), 2: bytes([2] * 32)}
+    assert signing.load_keys(str(d / "vehicle_{id}.key"), [2]) == {2: bytes([2] * 32)}
     (tmp_path / "short.key").write_bytes(b"123")
     with pytest.raises(VehicleError, match="short.key"):
-        codec.load_keys(str(tmp_path / "short.key"), [1])
+        signing.load_keys(str(tmp_path / "short.key"), [1])
     with pytest.raises(VehicleError, match="vehicle_3.key"):
-        codec.load_keys(str(d), [3])
+        signing.load_keys(str(d), [3])
 
 
 # --- the vehicle model -------------------------------------------------------------------------

@@ -23,6 +23,7 @@ from pathlib import Path
 from swarm import process
 from swarm.errors import LaunchError, SwarmError
 from swarm.net import keys, transport
+from swarm.mavlink.conventions import DEFAULT_AGENT_PORT_BASE, DEFAULT_PLANT_PORT_BASE
 from swarm.recording.report import convergence_failure
 
 __all__ = ["main", "main_demo", "RunPlan", "Child", "plan_commands", "DEFAULT_DEMO_DURATION_S"]
@@ -75,9 +76,9 @@ def plan_commands(plan: RunPlan) -> list[Child]:
     def key_args(vehicle: int | None) -> list[str]:
         if plan.mavlink_keys is None:
             return []
-        from swarm.net.security import mavlink_key_path
+        from swarm.mavlink import signing
 
-        path = plan.mavlink_keys if vehicle is None else mavlink_key_path(plan.mavlink_keys, vehicle)
+        path = plan.mavlink_keys if vehicle is None else signing.key_path(plan.mavlink_keys, vehicle)
         return ["--mavlink-key", str(path)]
 
     children: list[Child] = []
@@ -298,8 +299,8 @@ def _parser(prog: str, demo: bool) -> argparse.ArgumentParser:
         "signing with one key per vehicle (implies --router)",
     )
     parser.add_argument("--tls", action="store_true", help="with --secure: TLS to the router")
-    parser.add_argument("--agent-port-base", type=int, default=14540)
-    parser.add_argument("--plant-port-base", type=int, default=14580)
+    parser.add_argument("--agent-port-base", type=int, default=DEFAULT_AGENT_PORT_BASE)
+    parser.add_argument("--plant-port-base", type=int, default=DEFAULT_PLANT_PORT_BASE)
     parser.add_argument(
         "--converge-tol", type=float, default=0.1,
         help="max steady-state |e| (m) outside the machine's stalls for the run to count as converged (exit 1 otherwise)",
@@ -354,7 +355,7 @@ def run(args: argparse.Namespace, scenario_path: Path) -> int:
             Path(secrets.name) / "zenoh", fleet, n_agents, router_endpoint, tls=args.tls
         )
         mavlink_keys = Path(secrets.name) / "mavlink"
-        security.make_mavlink_keys(mavlink_keys, n_agents)
+        signing.make_keys(mavlink_keys, n_agents)
     duration = float(args.duration if args.duration is not None else scenario.duration_s)
     plan = RunPlan(
         scenario=scenario_path.resolve(),
@@ -366,6 +367,7 @@ def run(args: argparse.Namespace, scenario_path: Path) -> int:
         router_endpoint=router_endpoint,
         agent_port_base=args.agent_port_base,
         plant_port_base=args.plant_port_base,
+        from swarm.mavlink import signing
         secure_configs=secure_configs,
         mavlink_keys=mavlink_keys,
     )
