@@ -22,8 +22,8 @@ from pathlib import Path
 
 from swarm import process
 from swarm.errors import LaunchError, SwarmError
-from swarm.net import keys, transport
 from swarm.mavlink.conventions import DEFAULT_AGENT_PORT_BASE, DEFAULT_PLANT_PORT_BASE
+from swarm.net import keys, transport
 from swarm.recording.report import convergence_failure
 
 __all__ = ["main", "main_demo", "RunPlan", "Child", "plan_commands", "DEFAULT_DEMO_DURATION_S"]
@@ -347,6 +347,7 @@ def run(args: argparse.Namespace, scenario_path: Path) -> int:
     if args.secure or args.tls:
         import tempfile
 
+        from swarm.mavlink import signing
         from swarm.net import security
 
         # Secrets stay out of the run directory (it is meant to be shared).
@@ -367,7 +368,6 @@ def run(args: argparse.Namespace, scenario_path: Path) -> int:
         router_endpoint=router_endpoint,
         agent_port_base=args.agent_port_base,
         plant_port_base=args.plant_port_base,
-        from swarm.mavlink import signing
         secure_configs=secure_configs,
         mavlink_keys=mavlink_keys,
     )
