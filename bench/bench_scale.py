@@ -234,8 +234,12 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     options = {"seed": args.seed, "omega_rad_s": args.omega, "perturbation_m": args.perturbation}
     could_not_start: dict[float, int] = {}
+    total = len(csv(args.agents, int)) * len(csv(args.rate, float))
     for n in csv(args.agents, int):
         for rate in csv(args.rate, float):
+            # Which configuration runs and how many remain (stderr: the tables stay on stdout).
+            print(f"swarm bench scale: [{len(rows) + 1}/{total}] {n} agents at {rate:g} Hz,"
+                  f" {total - len(rows) - 1} after it", file=sys.stderr, flush=True)
             if args.skip_after_start_failure and rate in could_not_start:
                 row = {"benchmark": "scale", "agents": n, "rate_hz": rate, "skipped": True,
                        "failure": f"skipped: {could_not_start[rate]} agents could not start a"

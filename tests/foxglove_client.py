@@ -86,6 +86,8 @@ async def _watch(url: str, seconds: float, subscribe: Any, session: Session, unt
                 raw = await asyncio.wait_for(ws.recv(), 0.2)
             except TimeoutError:
                 continue
+            except websockets.ConnectionClosed:
+                return  # the server stopped: what it sent is all there is
             if isinstance(raw, str):
                 msg = json.loads(raw)
                 if msg["op"] == "serverInfo":

@@ -3,7 +3,9 @@ the foxglove-sdk server of `swarm view`, `swarm run --view` and `swarm replay --
 
 from __future__ import annotations
 
+import itertools
 import re
+import socket
 import subprocess
 import sys
 import threading
@@ -17,7 +19,7 @@ from support import REPO, free_port_base, new_fleet
 from swarm.messages import AgentState, DesignRecord, TruthFrame, TruthVehicle, encode
 from swarm.net import keys
 from swarm.recording.live import LiveFeed, LiveServer, log_formats, stream_log
-from swarm.recording.mcap_io import fleet_of_topic, iter_records
+from swarm.recording.mcap_io import fleet_of_topic, iter_records, message_type_for_key
 
 PY = sys.executable
 OLD = Path(__file__).parent / "data" / "old_run.mcap"
@@ -85,7 +87,7 @@ def test_a_late_viewer_gets_the_design_and_the_latest_state_at_once():
 
 def test_stream_log_sends_the_whole_log_in_order_to_a_subscribed_viewer():
     want = [(r.topic, r.log_time_ns) for r in iter_records(OLD)]
-    with LiveServer(port=0, backlog=len(want) + 100) as server:
+    with LiveServer(port=0, backlog=len(want) + 100, channels=log_formats(OLD)) as server:
         result: dict = {}
         t = threading.Thread(
             target=lambda: result.update(r=stream_log(server, OLD, speed=float("inf"), wait_s=10.0))
@@ -108,6 +110,12 @@ def test_stream_log_sends_the_whole_log_in_order_to_a_subscribed_viewer():
 # --- acceptance: real processes -----------------------------------------------------------------
 
 
+def _free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def _url_from(proc: subprocess.Popen, pattern: str, timeout_s: float, lines: list[str]) -> str:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -123,15 +131,21 @@ def _url_from(proc: subprocess.Popen, pattern: str, timeout_s: float, lines: lis
     raise AssertionError("no URL in the output:\n" + "".join(lines))
 
 
-def _drain(proc: subprocess.Popen, lines: list[str]) -> threading.Thread:
-    t = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
+def _drain(proc: subprocess.Popen, lines: list[str], timed: list | None = None):
+    def run() -> None:
+        for line in proc.stdout:
+            lines.append(line)
+            if timed is not None:
+                timed.append((time.monotonic(), line))
+
+    t = threading.Thread(target=run, daemon=True)
     t.start()
     return t
 
 
 @pytest.mark.slow
 def test_swarm_run_view_serves_scene_poses_and_state_at_10_hz(tmp_path):
-    port = free_port_base(1)
+    port = _free_tcp_port()
     fleet = new_fleet("view")
     ports = free_port_base(8)
     cmd = [
@@ -159,7 +173,8 @@ def test_swarm_run_view_serves_scene_poses_and_state_at_10_hz(tmp_path):
     lines: list[str] = []
     try:
         url = _url_from(proc, r"live view: (ws://\S+)", 90, lines)
-        _drain(proc, lines)
+        timed: list[tuple[float, str]] = []
+        reader = _drain(proc, lines, timed)
         scene, poses = keys.viz_scene(fleet), keys.viz_poses(fleet)
         wanted = {scene, poses, keys.agent_status(fleet, 1), keys.agent_state(fleet, 1)}
 
@@ -169,7 +184,13 @@ def test_swarm_run_view_serves_scene_poses_and_state_at_10_hz(tmp_path):
         session = watch(url, 60.0, subscribe=lambda t: t in wanted or "/agent/" in t, until=done)
     finally:
         proc.wait(120)
+    reader.join(10)
     assert proc.returncode == 0, "".join(lines)
+    # piped, `swarm run` prints plain progress lines at least every 5 s
+    ticks = [t for t, line in timed if line.startswith("progress: t ")]
+    assert len(ticks) >= 4, "".join(lines)
+    assert max(b - a for a, b in itertools.pairwise(ticks)) < 5.0
+    assert "\r" not in "".join(lines)
     assert wanted <= session.topics(), session.topics()
     scenes = session.by_topic(scene)
     assert len(scenes) >= 60, f"{len(scenes)} scenes"
@@ -187,7 +208,7 @@ def test_swarm_run_view_serves_scene_poses_and_state_at_10_hz(tmp_path):
 @pytest.mark.slow
 def test_swarm_replay_view_streams_the_log_in_order():
     want = [(r.topic, r.log_time_ns) for r in iter_records(OLD)]
-    port = free_port_base(1)
+    port = _free_tcp_port()
     cmd = [
         PY,
         "-m",
@@ -217,3 +238,23 @@ def test_swarm_replay_view_streams_the_log_in_order():
     span = session.messages[-1].wall_s - session.messages[0].wall_s
     log_span = (want[-1][1] - want[0][1]) / 1e9
     assert span == pytest.approx(log_span / 4, rel=0.3)  # at the replay speed
+
+
+def test_the_foxglove_layout_opens_on_the_fleet_demo_channels():
+    import json
+
+    layout = json.loads((REPO / "config" / "foxglove" / "layout.json").read_text())
+
+    def panels(node):
+        if isinstance(node, str):
+            return [node]
+        return panels(node["first"]) + panels(node["second"])
+
+    ids = panels(layout["layout"])
+    assert set(ids) == set(layout["configById"])
+    assert {i.split("!")[0] for i in ids} >= {"3D", "Plot", "StateTransitions", "RawMessages"}
+    text = json.dumps(layout["configById"])
+    topics = set(re.findall(r"swarm/demo/[a-z0-9/]+?(?=[.\"])", text))
+    assert keys.viz_scene("demo") in topics and keys.agent_status("demo", 1) in topics
+    for topic in topics:  # every topic is one the recording and the live view carry
+        assert message_type_for_key(topic) is not None or "/viz/" in topic, topic

@@ -45,7 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--host", default="127.0.0.1", help="--view: address to serve on")
     parser.add_argument(
-        "--linger", type=float, default=0.0, help="--view: keep serving this long after the end"
+        "--linger",
+        type=float,
+        default=2.0,
+        help="--view: keep serving this long after the end (the viewers' queues drain)",
     )
     parser.add_argument("--tolerance", type=float, default=1e-9, help="--verify: m/s")
     parser.add_argument(
@@ -94,12 +97,17 @@ def main(argv: list[str]) -> int:
 
 
 def _view(args: argparse.Namespace, stop: threading.Event) -> int:
-    from swarm.recording.live import LiveServer, stream_log
+    from swarm.recording.live import LiveServer, log_formats, stream_log
 
     name = f"swarm replay {args.file.name}"
     # A backlog deep enough that a viewer slower than --speed lags instead of losing messages.
     with LiveServer(
-        host=args.host, port=args.view, name=name, time_capability=True, backlog=100_000
+        host=args.host,
+        port=args.view,
+        name=name,
+        time_capability=True,
+        backlog=100_000,
+        channels=log_formats(args.file),
     ) as server:
         print(f"swarm replay: {args.file} on {server.url}", flush=True)
         # --wait: how long to wait for a viewer subscribed to every channel before streaming

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from swarm import process
+from swarm.commands.progress import Progress
 from swarm.errors import LaunchError, SwarmError
 from swarm.mavlink.conventions import DEFAULT_AGENT_PORT_BASE, DEFAULT_PLANT_PORT_BASE
 from swarm.net import keys, transport
@@ -57,6 +58,8 @@ class RunPlan:
     # --secure: per-identity Zenoh client configs (router ACL) and per-vehicle MAVLink keys
     secure_configs: dict[str, Path] | None = None
     mavlink_keys: Path | None = None
+    view_port: int | None = None  # --view: a `swarm view` child serves Foxglove on this port
+    gcs_port: int = 0  # --gcs-port: the plant's ground-station port (QGroundControl), 0: off
 
 
 def _py(module: str) -> list[str]:
@@ -96,6 +99,9 @@ def plan_commands(plan: RunPlan) -> list[Child]:
             + zargs("recorder"),
         )
     )
+    if plan.view_port is not None:  # it reads what the recorder reads
+        view = ["view", "--fleet", plan.fleet, "--port", str(plan.view_port)]
+        children.append(Child("viewer", _py("swarm") + view + zargs("recorder")))
     ports = [
         "--agent-port-base",
         str(plan.agent_port_base),
@@ -107,7 +113,7 @@ def plan_commands(plan: RunPlan) -> list[Child]:
             "plant",
             _py("sitl_plant")
             + ["--vehicles", str(len(plan.agents)), "--fleet", plan.fleet]
-            + ["--scenario", str(plan.scenario), "--gcs-port", "0"]
+            + ["--scenario", str(plan.scenario), "--gcs-port", str(plan.gcs_port)]
             + ports
             + key_args(None)
             + zargs("plant"),
@@ -187,6 +193,10 @@ class _Run:
         with self._open_session() as session:
             self._start(by_name["recorder"])
             self._wait_alive(session, "recorder", None, 30)
+            if "viewer" in by_name:
+                self._start(by_name["viewer"])
+                self._wait_alive(session, "viewer", None, 30)
+                print(f"swarm run: live view: ws://127.0.0.1:{self.plan.view_port}", flush=True)
             self._start(by_name["plant"])
             self._wait_alive(session, "plant", None, 30)
             for agent_id in self.plan.agents:
@@ -195,15 +205,17 @@ class _Run:
             self._start(by_name["ground"])
             ground = by_name["ground"]
             deadline = time.monotonic() + self.plan.duration_s + 120
-            while ground.alive():
-                if self.stop_requested.is_set():
-                    raise LaunchError(self.reason or "interrupted")
-                dead = self._dead_child()
-                if dead is not None:
-                    raise LaunchError(self._death_message(dead))
-                if time.monotonic() > deadline:
-                    raise LaunchError("ground station did not finish in time")
-                time.sleep(0.1)
+            with Progress(session, self.plan.fleet, self.plan.duration_s) as progress:
+                while ground.alive():
+                    if self.stop_requested.is_set():
+                        raise LaunchError(self.reason or "interrupted")
+                    dead = self._dead_child()
+                    if dead is not None:
+                        raise LaunchError(self._death_message(dead))
+                    if time.monotonic() > deadline:
+                        raise LaunchError("ground station did not finish in time")
+                    progress.tick()
+                    time.sleep(0.1)
             if ground.proc.returncode != 0:
                 raise LaunchError(self._death_message(ground))
             # Let the recorder take the last samples of the stop.
@@ -291,6 +303,14 @@ def _parser(prog: str, demo: bool) -> argparse.ArgumentParser:
         "--overwrite", action="store_true", help="replace an earlier run in --out (refused otherwise)"
     )
     parser.add_argument("--fleet", default=None, help="fleet name (default: a fresh one)")
+    parser.add_argument(
+        "--view", nargs="?", type=int, const=8765, metavar="PORT",
+        help="also serve the fleet live to Foxglove (swarm view) on PORT (default 8765)",
+    )
+    parser.add_argument(
+        "--gcs-port", type=int, default=0,
+        help="UDP port the plant also sends every vehicle to, for QGroundControl (14550); 0: off",
+    )
     parser.add_argument("--router", action="store_true", help="run through `swarm router` (clients)")
     parser.add_argument("--router-port", type=int, default=7447)
     parser.add_argument(
@@ -370,6 +390,8 @@ def run(args: argparse.Namespace, scenario_path: Path) -> int:
         plant_port_base=args.plant_port_base,
         secure_configs=secure_configs,
         mavlink_keys=mavlink_keys,
+        view_port=args.view,
+        gcs_port=args.gcs_port,
     )
     runner = _Run(plan)
 

@@ -20,6 +20,7 @@ import zenoh
 from swarm.net import keys
 from swarm.net.transport import ZenohOptions, add_zenoh_args, declare_alive, open_session
 from swarm.recording.live import DEFAULT_PORT, LiveFeed, LiveServer
+from swarm.recording.mcap_io import channel_format
 
 __all__ = ["build_parser", "main", "add_view_args"]
 
@@ -57,7 +58,19 @@ def main(argv: list[str]) -> int:
         if sample.kind == zenoh.SampleKind.PUT:
             samples.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
 
-    with LiveServer(host=args.host, port=args.port, name=f"swarm {fleet}") as server:
+    # The fleet-wide channels exist from the start (in every client's first advertisement);
+    # the agents' appear with their first sample.
+    fleet_keys = (
+        keys.ground_design,
+        keys.fleet_cmd,
+        keys.plant_truth,
+        keys.viz_scene,
+        keys.viz_poses,
+    )
+    channels = {key(fleet): channel_format(key(fleet)) for key in fleet_keys}
+    with LiveServer(
+        host=args.host, port=args.port, name=f"swarm {fleet}", channels=channels
+    ) as server:
         feed = LiveFeed(server, fleet, scene_hz=args.scene_rate)
 
         def pump() -> None:

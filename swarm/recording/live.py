@@ -65,6 +65,7 @@ class LiveServer:
         name: str = "swarm",
         time_capability: bool = False,
         backlog: int | None = None,
+        channels: dict[str, ChannelFormat] | None = None,
     ) -> None:
         self._context = foxglove.Context()
         self._lock = threading.Lock()
@@ -72,6 +73,10 @@ class LiveServer:
         self._latest: dict[str, tuple[bytes, int]] = {}
         self._subscribed: dict[int, set[str]] = {}  # client id -> topics it subscribed
         self._changed = threading.Condition(self._lock)
+        for topic, fmt in (channels or {}).items():
+            # Declared before the server starts, a channel is in the advertisement every client
+            # gets on connecting (a channel added while a client connects can miss it).
+            self._channel_locked(topic, fmt)
         caps = [Capability.Time] if time_capability else []
         self._time = time_capability
         try:
