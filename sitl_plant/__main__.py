@@ -17,7 +17,7 @@ import logging
 import signal
 import sys
 
-from sitl_plant.plant import READY_TAG, Plant, PlantConfig
+from sitl_plant.plant import READY_TAG, Plant, PlantOptions
 from swarm.errors import SwarmError
 from swarm.geo import Geodetic
 from swarm.mavlink.conventions import (
@@ -26,7 +26,7 @@ from swarm.mavlink.conventions import (
     DEFAULT_PLANT_PORT_BASE,
 )
 
-__all__ = ["main", "build_parser", "config_from_args"]
+__all__ = ["main", "build_parser", "options_from_args", "run"]
 
 _log = logging.getLogger("sitl_plant")
 
@@ -95,7 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def config_from_args(args: argparse.Namespace) -> PlantConfig:
+def options_from_args(args: argparse.Namespace) -> PlantOptions:
     from swarm.net.transport import ZenohOptions
 
     vehicles = args.vehicles
@@ -105,7 +105,7 @@ def config_from_args(args: argparse.Namespace) -> PlantConfig:
         from sitl_plant.initial import scenario_agent_count
 
         vehicles = scenario_agent_count(args.scenario)
-    return PlantConfig(
+    return PlantOptions(
         vehicles=vehicles,
         fleet=args.fleet,
         scenario=args.scenario,
@@ -129,9 +129,9 @@ def config_from_args(args: argparse.Namespace) -> PlantConfig:
     )
 
 
-def run(cfg: PlantConfig) -> int:
+def run(options: PlantOptions) -> int:
     """Open, announce, simulate until SIGINT/SIGTERM, close; returns the exit code."""
-    plant = Plant(cfg)
+    plant = Plant(options)
     previous = {}
     for sig in (signal.SIGINT, signal.SIGTERM):
         previous[sig] = signal.signal(sig, lambda *_: plant.stop())
@@ -161,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     # a short switch interval keeps that small.
     sys.setswitchinterval(0.001)
     try:
-        return run(config_from_args(args))
+        return run(options_from_args(args))
     except SwarmError as exc:
         print(f"swarm-plant: error: {exc}", file=sys.stderr)
         return 2

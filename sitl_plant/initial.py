@@ -20,7 +20,7 @@ def grid_positions(n: int, spacing_m: float) -> np.ndarray:
 
 
 def initial_conditions(cfg: Any) -> tuple[np.ndarray, np.ndarray]:
-    """(ground positions (n, 3) world NED, headings (n,) rad) of a PlantConfig: explicit, scenario, or grid."""
+    """(ground positions (n, 3) world NED, headings (n,) rad) of a PlantOptions: explicit, scenario, or grid."""
     rng = np.random.default_rng(cfg.seed)
     if cfg.ground_ned_m is not None:
         ground = np.asarray(cfg.ground_ned_m, dtype=float).reshape(-1, 3)

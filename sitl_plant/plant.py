@@ -51,7 +51,7 @@ from swarm.mavlink.conventions import (
 from swarm.messages import FleetCommand, TruthFrame, TruthVehicle
 from swarm.net import keys
 
-__all__ = ["PlantConfig", "Plant", "initial_conditions", "grid_positions", "STATUS_TAG", "READY_TAG"]
+__all__ = ["PlantOptions", "Plant", "initial_conditions", "grid_positions", "STATUS_TAG", "READY_TAG"]
 
 _log = logging.getLogger("sitl_plant")
 
@@ -60,7 +60,7 @@ READY_TAG = "PLANT_READY"
 
 
 @dataclass(frozen=True)
-class PlantConfig:
+class PlantOptions:
     """Everything the plant needs; built from the CLI by sitl_plant.__main__."""
 
     vehicles: int
@@ -131,7 +131,7 @@ class _Counters:
 class Plant(DispatchMixin, RadioMixin):
     """The process body. `open()` binds everything, `run()` loops until `stop()`."""
 
-    def __init__(self, cfg: PlantConfig, clock: Clock | None = None) -> None:
+    def __init__(self, cfg: PlantOptions, clock: Clock | None = None) -> None:
         cfg.validate()
         self.cfg = cfg
         self.clock = clock or WallClock()

@@ -23,7 +23,7 @@ from sitl_plant.fleet import (  # noqa: E402
     Mode,
     custom_mode_of,
 )
-from sitl_plant.plant import Plant, PlantConfig, grid_positions  # noqa: E402
+from sitl_plant.plant import Plant, PlantOptions, grid_positions  # noqa: E402
 from swarm.clock import NS_PER_S, ManualClock  # noqa: E402
 from swarm.errors import VehicleError  # noqa: E402
 from swarm.geo import geodetic_to_ned  # noqa: E402
@@ -313,7 +313,7 @@ def test_requests_and_parameters():
 
 
 def test_truth_frame_matches_the_contract():
-    cfg = PlantConfig(vehicles=3, fleet="t", zenoh=None)
+    cfg = PlantOptions(vehicles=3, fleet="t", zenoh=None)
     plant = Plant(cfg, clock=ManualClock(5 * NS_PER_S))
     frame = plant.truth_frame(6 * NS_PER_S)
     data = msgspec.json.decode(msgspec.json.encode(frame))
@@ -327,8 +327,8 @@ def test_truth_frame_matches_the_contract():
 
 def test_config_errors_name_the_option():
     with pytest.raises(VehicleError, match="--vehicles"):
-        Plant(PlantConfig(vehicles=0))
+        Plant(PlantOptions(vehicles=0))
     with pytest.raises(VehicleError, match="--agent-port-base"):
-        Plant(PlantConfig(vehicles=4, agent_port_base=14580, plant_port_base=14582))
+        Plant(PlantOptions(vehicles=4, agent_port_base=14580, plant_port_base=14582))
     with pytest.raises(VehicleError, match="--telemetry-hz"):
-        Plant(PlantConfig(vehicles=1, rate_hz=50, telemetry_hz=100))
+        Plant(PlantOptions(vehicles=1, rate_hz=50, telemetry_hz=100))
