@@ -22,21 +22,16 @@ from swarm.net.transport import ZenohOptions, add_zenoh_args, declare_alive, ope
 from swarm.recording.live import DEFAULT_PORT, LiveFeed, LiveServer
 from swarm.recording.mcap_io import channel_format
 
-__all__ = ["build_parser", "main", "add_view_args"]
+__all__ = ["build_parser", "main"]
 
 _STOP = object()
-
-
-def add_view_args(parser: argparse.ArgumentParser) -> None:
-    """--port/--host of the live view (shared with nothing else: `--view` elsewhere is one flag)."""
-    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="WebSocket port (0: any)")
-    parser.add_argument("--host", default="127.0.0.1", help="address to serve on")
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="swarm view", description=__doc__.split("\n")[0])
     parser.add_argument("--fleet", required=True)
-    add_view_args(parser)
+    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="WebSocket port (0: any)")
+    parser.add_argument("--host", default="127.0.0.1", help="address to serve on")
     parser.add_argument(
         "--scene-rate", type=float, default=20.0, help="3D scene updates per second (0: none)"
     )
