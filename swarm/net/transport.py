@@ -52,6 +52,7 @@ __all__ = [
     "DropCounter",
     "StatePublisher",
     "ReliablePublisher",
+    "ReplayPublisher",
     "LatestCache",
     "FaultInjection",
     "Inbox",
@@ -267,6 +268,25 @@ class ReliablePublisher(_Publisher):
             priority=zenoh.Priority.DATA_HIGH,
             reliability=zenoh.Reliability.RELIABLE,
         )
+
+
+class ReplayPublisher(_Publisher):
+    """Reliable, blocks on congestion, ordinary data priority: a replay delivers everything
+    it republishes without competing with a live fleet's commands."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        super().__init__(
+            session,
+            key,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+            priority=zenoh.Priority.DATA,
+        )
+
+    @property
+    def matched(self) -> bool:
+        """Does a subscriber match the key right now?"""
+        return bool(self._pub.matching_status.matching)
 
 
 @dataclass(frozen=True)

@@ -141,7 +141,7 @@ def replay(
     topics: exact topics or key expressions (in the recording's own fleet); fleet: rewrite
     the fleet chunk of every key; wait_s: how long to wait for a matching subscriber first.
     """
-    import zenoh
+    from swarm.net.transport import ReplayPublisher  # here: --verify needs no zenoh
 
     if speed <= 0:
         raise RecordingError(f"--speed {speed}: must be > 0")
@@ -159,15 +159,10 @@ def replay(
             key = rewrite_fleet(topic, fleet) if fleet else topic
             # Reliable and blocking for every key (live, states are best effort): a replay
             # is for seeing everything that was recorded.
-            publishers[topic] = session.declare_publisher(
-                key,
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                reliability=zenoh.Reliability.RELIABLE,
-                priority=zenoh.Priority.DATA,
-            )
+            publishers[topic] = ReplayPublisher(session, key)
         deadline = time.monotonic() + wait_s
         while publishers and time.monotonic() < deadline:
-            if any(p.matching_status.matching for p in publishers.values()):
+            if any(p.matched for p in publishers.values()):
                 result.matched = True
                 break
             time.sleep(0.02)
@@ -187,7 +182,7 @@ def replay(
                 clock.sleep_until_ns(target)
             else:
                 result.max_lag_s = max(result.max_lag_s, (now - target) / 1e9)
-            publishers[rec.topic].put(rec.data)
+            publishers[rec.topic].put_bytes(rec.data)
             result.published += 1
             progress.update(result.published, (rec.log_time_ns - first_log) / 1e9, info.span_s)
         progress.close()
@@ -196,7 +191,7 @@ def replay(
         time.sleep(0.3)
     finally:
         for pub in publishers.values():
-            pub.undeclare()
+            pub.close()
     return result
 
 
