@@ -347,13 +347,13 @@ def test_a_stalled_plant_applies_queued_setpoints_at_their_arrival(stack, tmp_pa
     c.stream(0.3, vx=0.0, vy=0.0, vz=0.0)
     p0 = c.wait("LOCAL_POSITION_NED")
     assert plant.proc is not None
-    os.kill(plant.proc.pid, signal.SIGSTOP)
+    plant.proc.signal(signal.SIGSTOP)
     try:
         c.stream(0.4, vx=0.0, vy=0.0, vz=0.0)
         switch_ns = c.setpoint(1.0, 0.0, 0.0)
         c.stream(0.6, vx=1.0, vy=0.0, vz=0.0)
     finally:
-        os.kill(plant.proc.pid, signal.SIGCONT)
+        plant.proc.signal(signal.SIGCONT)
     c.stream(0.2, vx=1.0, vy=0.0, vz=0.0)
     end_ns = c.setpoint(0.0, 0.0, 0.0)
     c.stream(0.3, vx=0.0, vy=0.0, vz=0.0)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import time
 
@@ -82,7 +81,7 @@ def test_liveliness_sees_sigkill_fast_and_sigstop_within_lease(session, fleet, p
     victim = procs.start("kill", PEER + [fleet, "1"])
     wait_for(lambda: "1" in watcher.alive(), 20, "agent 1 alive")
     watcher.events()
-    os.kill(victim.pid, signal.SIGKILL)
+    victim.signal(signal.SIGKILL)
     killed_ns = time.time_ns()
     wait_for(lambda: "1" not in watcher.alive(), 5, "agent 1 gone after SIGKILL", poll_s=0.001)
     gone = [ns for ident, up, ns in watcher.events() if ident == "1" and not up]
@@ -92,7 +91,7 @@ def test_liveliness_sees_sigkill_fast_and_sigstop_within_lease(session, fleet, p
     hung = procs.start("hang", PEER + [fleet, "2"])
     wait_for(lambda: "2" in watcher.alive(), 20, "agent 2 alive")
     watcher.events()
-    os.kill(hung.pid, signal.SIGSTOP)
+    hung.signal(signal.SIGSTOP)
     stopped_ns = time.time_ns()
     try:
         wait_for(lambda: "2" not in watcher.alive(), 5, "agent 2 gone after SIGSTOP", poll_s=0.005)
@@ -100,7 +99,7 @@ def test_liveliness_sees_sigkill_fast_and_sigstop_within_lease(session, fleet, p
         stop_s = (gone[0] - stopped_ns) / 1e9
         assert stop_s < 1.5, f"SIGSTOP seen after {stop_s:.2f} s"
     finally:
-        os.kill(hung.pid, signal.SIGCONT)
+        hung.signal(signal.SIGCONT)
 
 
 @pytest.mark.slow
