@@ -24,6 +24,7 @@ SUBCOMMANDS: dict[str, tuple[str, str, str]] = {
     "plot": ("swarm.commands.plot", "main", "the paper's figure for a run"),
     "recover": ("swarm.commands.recover", "main", "rewrite a truncated MCAP into a valid one"),
     "router": ("swarm.commands.router", "main", "a Zenoh router for multi-host runs"),
+    "security": ("swarm.commands.security", "main", "write a fleet's Zenoh ACL configs or MAVLink keys"),
     "bench": ("bench.cli", "main", "benchmarks (results under bench/results/)"),
 }
 

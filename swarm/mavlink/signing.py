@@ -7,21 +7,19 @@ i = 1..n; the plant takes the directory (`--mavlink-key DIR`, or a template
 (`--mavlink-key DIR/vehicle_<i>.key`). Keys differ per vehicle, so a key leaked from one agent
 cannot command another vehicle.
 
-    python -m swarm.mavlink.signing DIR --vehicles N     # write N keys, print their paths
+    swarm security mavlink DIR --vehicles N     # write N keys, print their paths
 """
 
 from __future__ import annotations
 
-import argparse
 import os
 import secrets
-import sys
 from collections.abc import Iterable
 from pathlib import Path
 
-from swarm.errors import SwarmError, VehicleError
+from swarm.errors import VehicleError
 
-__all__ = ["KEY_BYTES", "key_path", "make_keys", "load_key", "load_keys", "main"]
+__all__ = ["KEY_BYTES", "key_path", "make_keys", "load_key", "load_keys"]
 
 KEY_BYTES = 32
 
@@ -86,21 +84,3 @@ def load_keys(spec_path: str, vehicle_ids: Iterable[int]) -> dict[int, bytes]:
     key = load_key(path)
     return {i: key for i in ids}
 
-
-def main(argv: list[str] | None = None) -> int:
-    """python -m swarm.mavlink.signing DIR --vehicles N: one signing key per vehicle."""
-    parser = argparse.ArgumentParser(prog="python -m swarm.mavlink.signing", description=main.__doc__)
-    parser.add_argument("directory", type=Path)
-    parser.add_argument("--vehicles", type=int, required=True)
-    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    try:
-        for path in make_keys(args.directory, args.vehicles):
-            print(path)
-    except SwarmError as exc:
-        print(f"swarm.mavlink.signing: {exc}", file=sys.stderr)
-        return 1
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

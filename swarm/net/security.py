@@ -26,20 +26,18 @@ MAVLink signing keys are the MAVLink room's: swarm.mavlink.signing.
 
 from __future__ import annotations
 
-import argparse
 import ipaddress
 import json
 import os
 import secrets
 import shutil
 import subprocess
-import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from swarm.errors import SwarmError, TransportError
+from swarm.errors import TransportError
 from swarm.net import keys
 
 __all__ = [
@@ -53,7 +51,6 @@ __all__ = [
     "router_config",
     "client_config",
     "write_secure_configs",
-    "main",
 ]
 
 ROUTER = "router"
@@ -407,40 +404,3 @@ def _endpoint_hosts(*endpoints: str) -> tuple[str, ...]:
     hosts += ["localhost", "127.0.0.1"]
     return tuple(dict.fromkeys(h for h in hosts if h not in ("0.0.0.0", "::", "")))
 
-
-# --- command line --------------------------------------------------------------------------
-
-
-def main(argv: list[str]) -> int:
-    """python -m swarm.net.security zenoh ...: write a fleet's Zenoh security material.
-
-    (MAVLink signing keys: python -m swarm.mavlink.signing DIR --vehicles N.)
-    """
-    parser = argparse.ArgumentParser(prog="python -m swarm.net.security", description=main.__doc__)
-    sub = parser.add_subparsers(dest="what", required=True)
-    z = sub.add_parser("zenoh", help="router config + user dictionary + one client config each")
-    z.add_argument("directory", type=Path)
-    z.add_argument("--fleet", required=True)
-    z.add_argument("--agents", type=int, required=True)
-    z.add_argument("--endpoint", default="tcp/127.0.0.1:7447", help="where clients connect")
-    z.add_argument("--listen", default=None, help="where the router listens (default --endpoint)")
-    z.add_argument("--tls", action="store_true", help="TLS (endpoint tls/host:port)")
-    z.add_argument(
-        "--relative-to", type=Path, default=None, help="write paths relative to this directory"
-    )
-    args = parser.parse_args(argv)
-    try:
-        paths = write_secure_configs(
-            args.directory, args.fleet, args.agents, args.endpoint, args.tls,
-            listen_endpoint=args.listen, relative_to=args.relative_to,
-        )
-        for name, path in paths.items():
-            print(f"{name:<10} {path}")
-    except SwarmError as exc:
-        print(f"swarm.net.security: {exc}", file=sys.stderr)
-        return 1
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main(sys.argv[1:]))
