@@ -75,7 +75,9 @@ class Session:
 async def _watch(url: str, seconds: float, subscribe: Any, session: Session, until: Any) -> None:
     import websockets
 
-    async with websockets.connect(url, subprotocols=SUBPROTOCOLS, max_size=None) as ws:
+    async with websockets.connect(
+        url, subprotocols=SUBPROTOCOLS, max_size=None, close_timeout=1
+    ) as ws:
         session.subprotocol = ws.subprotocol or ""
         sub_ids: dict[int, int] = {}  # subscription id -> channel id
         deadline = time.monotonic() + seconds

@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 import zenoh
 from foxglove_client import decode_protobuf
+from mcap.reader import make_reader
 
 from swarm.commands.plot import main as plot_main
 from swarm.net import keys
@@ -54,6 +55,18 @@ def test_the_two_logs_differ_only_in_the_viz_encoding(logs):
     first = next(iter_records(logs["new"], [scene]))
     msg = decode_protobuf(first.schema_name, new.channels[scene].schema_data, first.data)
     assert sum(e["id"].startswith("vehicle/") for e in msg["entities"]) == 4
+
+
+@pytest.mark.parametrize("which", ["old", "new"])
+def test_both_are_valid_mcap_for_a_seeking_reader(logs, which):
+    with open(logs[which], "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics.message_count > 1000
+        schemas = {s.name: s.encoding for s in summary.schemas.values()}
+    want = "protobuf" if which == "new" else "jsonschema"
+    assert schemas["foxglove.SceneUpdate"] == schemas["foxglove.PosesInFrame"] == want
+    assert schemas["swarm.AgentState"] == "jsonschema"
 
 
 @pytest.mark.parametrize("which", ["old", "new"])

@@ -182,6 +182,13 @@ def test_swarm_run_view_serves_scene_poses_and_state_at_10_hz(tmp_path):
             return len(s.by_topic(scene)) >= 60
 
         session = watch(url, 60.0, subscribe=lambda t: t in wanted or "/agent/" in t, until=done)
+        # A viewer connecting mid-run gets the design (uploaded once, long before) and the
+        # latest state at once.
+        design, state = keys.ground_design(fleet), keys.agent_state(fleet, 2)
+        late_started = time.monotonic()
+        late = watch(url, 5.0, until=lambda s: bool(s.by_topic(design) and s.by_topic(state)))
+        arrivals = [ms[0].wall_s for ms in (late.by_topic(design), late.by_topic(state)) if ms]
+        late_s = max(arrivals, default=late_started + 99.0) - late_started
     finally:
         proc.wait(120)
     reader.join(10)
@@ -203,6 +210,10 @@ def test_swarm_run_view_serves_scene_poses_and_state_at_10_hz(tmp_path):
         assert sum(i.startswith("vehicle/") for i in ids) == 4
         assert sum(i.startswith("edge/") for i in ids) == 5
     assert session.by_topic(poses) and session.by_topic(keys.agent_status(fleet, 1))
+    assert late.by_topic(design) and late.by_topic(state), late.topics()
+    assert late_s < 2.0, f"{late_s:.2f} s"
+    got = late.by_topic(design)[0]
+    assert decode_message(late.channels[got.channel_id], got.data)["fleet"] == fleet
 
 
 @pytest.mark.slow

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import signal
 import sys
 import threading
@@ -181,6 +182,20 @@ class _Run:
         finally:
             watcher.close()
 
+    def _wait_serving(self, viewer: Child, timeout_s: float) -> str:
+        """Wait for `swarm view` to say it serves: its log line, not a liveliness token (it
+        runs as the recorder's identity, whose --secure ACL allows the recorder's token only)."""
+        log = self.logs / f"{viewer.name}.log"
+        deadline = time.monotonic() + timeout_s
+        while (served := re.search(r" on (ws://\S+)", log.read_text(errors="replace"))) is None:
+            dead = self._dead_child()
+            if dead is not None:
+                raise LaunchError(self._death_message(dead))
+            if time.monotonic() > deadline:
+                raise LaunchError(f"viewer not serving on port {self.plan.view_port} after {timeout_s:g} s")
+            time.sleep(0.05)
+        return served.group(1)
+
     def _death_message(self, child: Child) -> str:
         tail = (self.logs / f"{child.name}.log").read_text(errors="replace").strip().splitlines()
         last = tail[-1] if tail else ""
@@ -195,8 +210,8 @@ class _Run:
             self._wait_alive(session, "recorder", None, 30)
             if "viewer" in by_name:
                 self._start(by_name["viewer"])
-                self._wait_alive(session, "viewer", None, 30)
-                print(f"swarm run: live view: ws://127.0.0.1:{self.plan.view_port}", flush=True)
+                url = self._wait_serving(by_name["viewer"], 30)
+                print(f"swarm run: live view: {url}", flush=True)
             self._start(by_name["plant"])
             self._wait_alive(session, "plant", None, 30)
             for agent_id in self.plan.agents:
