@@ -160,8 +160,13 @@ def _time(stamp_ns: int) -> Timestamp:
     return Timestamp(stamp_ns // _NS, stamp_ns % _NS)
 
 
+def _ned3(position_ned: list[float] | np.ndarray) -> np.ndarray:
+    """A position as (3,) NED, short vectors padded with zeros (as the plant's 2D frames)."""
+    return np.asarray((list(position_ned) + [0.0, 0.0, 0.0])[:3], dtype=float)
+
+
 def _enu(position_ned: list[float] | np.ndarray) -> tuple[float, float, float]:
-    n, e, d = (list(position_ned) + [0.0, 0.0, 0.0])[:3]
+    n, e, d = _ned3(position_ned)
     return float(e), float(n), float(-d)
 
 
@@ -239,10 +244,14 @@ def _designed_velocity_ned(truth: TruthFrame, design: DesignRecord) -> np.ndarra
         return None
     by_id = {v.id: v for v in truth.vehicles}
     desired = np.asarray([design.positions[i - 1] for i in ids], dtype=float)[:, :dims]
-    actual = _scenario_coords(np.asarray([by_id[i].position for i in ids], dtype=float), dims)
+    actual = _scenario_coords(np.asarray([_ned3(by_id[i].position) for i in ids]), dims)
     a = desired - desired.mean(axis=0)
     b = actual - actual.mean(axis=0)
-    u, _, vt = np.linalg.svd(b.T @ a)
+    with np.errstate(all="ignore"):
+        cov = b.T @ a
+    if not np.all(np.isfinite(cov)):
+        return None
+    u, _, vt = np.linalg.svd(cov)
     d = np.sign(np.linalg.det(u @ vt)) or 1.0
     fix = np.eye(dims)
     fix[-1, -1] = d
@@ -374,7 +383,8 @@ def scene_update(
             )
         )
     if truth.vehicles:
-        centre = np.mean([np.asarray(v.position, dtype=float)[:3] for v in truth.vehicles], axis=0)
+        with np.errstate(all="ignore"):
+            centre = np.mean([_ned3(v.position) for v in truth.vehicles], axis=0)
         where = _enu(centre)
         arrows = []
         v_ned = _designed_velocity_ned(truth, design) if design is not None else None
@@ -398,7 +408,7 @@ def scene_update(
         t_text = "-" if truth.t is None else f"{truth.t:.1f} s"
         err_text = "-" if max_err is None else f"{max_err:.3f} m"
         text = f"phase {fleet.phase}  t {t_text}\nmax |e| {err_text}\n{counts}"
-        top = max(float(np.asarray(v.position, dtype=float)[0]) for v in truth.vehicles)
+        top = max(float(_ned3(v.position)[0]) for v in truth.vehicles)
         entities.append(
             entity(
                 "panel",
