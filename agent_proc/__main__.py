@@ -21,6 +21,7 @@ import threading
 from agent_proc.agent import AgentOptions
 from agent_proc.process import run
 from swarm.errors import SwarmError
+from swarm.mavlink.autopilot import AUTOPILOT_CHOICES
 from swarm.mavlink.conventions import (
     DEFAULT_AGENT_PORT_BASE,
     DEFAULT_PLANT_PORT_BASE,
@@ -55,6 +56,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--vehicle-sysid", type=int, default=None,
         help="MAV_SYS_ID of the vehicle (default: the agent id; 0 = whichever answers)",
+    )
+    parser.add_argument(
+        "--autopilot", choices=AUTOPILOT_CHOICES, default="auto",
+        help="the vehicle's autopilot (default auto: from its HEARTBEAT, PX4 or ArduPilot)",
     )
     parser.add_argument(
         "--on-exit", choices=("hold", "land", "none"), default="hold",
@@ -99,6 +104,7 @@ def options_from_args(args: argparse.Namespace) -> AgentOptions:
         mavlink_out=out,
         mavlink_key=load_key(args.mavlink_key) if args.mavlink_key else None,
         vehicle_sysid=sysid,
+        autopilot=args.autopilot,
         zenoh=transport.ZenohOptions.from_args(args),
         on_exit=args.on_exit,
         vehicle_timeout_s=args.vehicle_timeout,

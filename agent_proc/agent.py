@@ -59,6 +59,7 @@ OnExit = Literal["hold", "land", "none"]
 OFFBOARD_STREAM_S = 1.0  # PX4 wants setpoints streaming before the switch to OFFBOARD
 READY_ALTITUDE_TOL_M = 0.25
 READY_CLIMB_TOL_M_S = 0.4
+TAKEOFF_GROUND_M = 0.3  # below this height above home an ArduPilot vehicle takes off by command
 MODE_GRACE_S = 2.5  # heartbeats come at 1 Hz: the mode we asked for may show up that late
 LINK_LOST_S = 3.0
 STATUS_PERIOD_S = 0.5
@@ -77,6 +78,7 @@ class AgentOptions:
     mavlink_out: tuple[str, int] | None = None
     mavlink_key: bytes | None = field(default=None, repr=False)
     vehicle_sysid: int | None = None
+    autopilot: str = "auto"  # px4 | ardupilot | auto (from the vehicle's HEARTBEAT)
     zenoh: transport.ZenohOptions = field(default_factory=transport.ZenohOptions)
     on_exit: OnExit = "hold"
     vehicle_timeout_s: float = 60.0
@@ -127,6 +129,7 @@ class Agent:
         self._ticks = 0
         self._last_data_age_s = 0.0
         self._stale: list[int] = []
+        self._climb_by_command = False  # ArduPilot: NAV_TAKEOFF climbs, no setpoints until ready
         self._prev_control_ns: int | None = None
         self._recover_t0_ns: int | None = None  # the mission t0 to go back to after a failure
         self._recover_tried_ns: int | None = None
@@ -294,6 +297,12 @@ class Agent:
                 self._offboard_since_ns = self.clock.now_ns()
                 self._set_phase("taking_off")
             return
+        if phase == "taking_off" and self._climb_by_command:
+            # ArduCopter climbs on its NAV_TAKEOFF: a velocity setpoint now would end the climb.
+            if self._at_altitude(cfg, own):
+                self._climb_by_command = False
+                self._set_phase("ready")
+            return
         if phase in ("taking_off", "ready"):
             self.link.send_velocity_body(control.takeoff_command(cfg, own, now))
             if phase == "taking_off" and self._at_altitude(cfg, own):
@@ -388,7 +397,19 @@ class Agent:
         self._last_out = None
         self._prev_control_ns = None
         self.commanded_hold = False
+        self._stop_vehicle_now()
         self._set_phase("error", reason)
+
+    def _stop_vehicle_now(self) -> None:
+        """ArduPilot flies its last velocity for GUID_TIMEOUT (3 s by default) when setpoints stop,
+        where PX4 holds after COM_OF_LOSS_T: leaving control, send it a zero velocity at once."""
+        autopilot = self.link.autopilot
+        if autopilot is None or not autopilot.takeoff_by_command or not self.link.in_offboard:
+            return
+        try:
+            self.link.send_velocity_body((0.0, 0.0, 0.0))
+        except VehicleError as exc:
+            _log.warning("could not stop the vehicle: %s", exc)
 
     def _maybe_recover(self) -> None:
         """In error during a mission: takeoff -> start(the same t0) again, once the vehicle's
@@ -443,11 +464,30 @@ class Agent:
     def _begin_takeoff(self) -> str:
         if self.phase in ("arming", "taking_off", "ready"):
             return f"already {self.phase}"
+        autopilot = self.link.autopilot
+        if autopilot is not None and autopilot.takeoff_by_command:
+            return self._begin_takeoff_by_command()
         self.link.arm(retries=2)
         self.last_error = ""
         self._offboard_since_ns = None
         self._set_phase("arming")
         return ""
+
+    def _begin_takeoff_by_command(self) -> str:
+        """ArduPilot: GUIDED, arm, MAV_CMD_NAV_TAKEOFF to the mission altitude (on the ground);
+        airborne already (after a stop or an error), GUIDED and the velocity climb as on PX4."""
+        assert self.config is not None
+        self.link.set_mode_offboard(retries=2)
+        self.link.arm(retries=2)
+        state = self.link.state()
+        on_ground = state is None or state.relative_alt_m < TAKEOFF_GROUND_M
+        if on_ground:
+            self.link.takeoff(self.config.altitude_m, retries=2)
+        self._climb_by_command = on_ground
+        self.last_error = ""
+        self._offboard_since_ns = self.clock.now_ns()
+        self._set_phase("taking_off")
+        return "take-off command" if on_ground else "airborne: climbing by setpoints"
 
     def _cmd_takeoff(self, cmd: FleetCommand) -> str:
         note = self._begin_takeoff()
@@ -499,6 +539,8 @@ class Agent:
         return ""
 
     def _leave_mission(self) -> None:
+        self._stop_vehicle_now()
+        self._climb_by_command = False
         self.commanded_hold = False
         self._recover_t0_ns = None
         self.pending_t0_ns = None

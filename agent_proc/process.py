@@ -72,6 +72,7 @@ def run(
             system_id=opts.vehicle_sysid,
             key=opts.mavlink_key,
             clock=clock,
+            autopilot=opts.autopilot,
         )
         with link:
             early_status("connecting")

@@ -1,6 +1,8 @@
-"""`swarm-plant` / `python -m sitl_plant`: N simulated PX4 vehicles over UDP MAVLink.
+"""`swarm-plant` / `python -m sitl_plant`: N simulated PX4 or ArduPilot vehicles over UDP MAVLink.
 
     swarm-plant --vehicles 4 --fleet demo                       # PX4 default ports
+    swarm-plant --vehicles 4 --fleet demo --autopilot ardupilot # ArduCopter, the same ports
+    swarm-plant --vehicles 4 --autopilot px4,px4,ardupilot,ardupilot   # a mixed fleet
     swarm-plant --vehicles 4 --fleet demo --scenario scenarios/paper_square.toml --no-zenoh
 
 Logs go to stderr. Lines `PLANT_READY {json}` (once, when every port is bound) and
@@ -46,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = argparse.ArgumentParser(
         prog="swarm-plant",
-        description="SITL kinematic plant: N PX4-like vehicles over UDP MAVLink, truth on Zenoh.",
+        description="SITL kinematic plant: N PX4- or ArduCopter-like vehicles over UDP MAVLink, truth on Zenoh.",
     )
     p.add_argument("--vehicles", type=int, default=None, help="number of vehicles (default: the scenario's)")
     p.add_argument("--fleet", default="default", help="fleet name (Zenoh keys swarm/<fleet>/...)")
@@ -56,6 +58,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tau-s", type=float, default=0.0, help="first-order velocity time constant (0: ideal)")
     p.add_argument("--max-speed-m-s", type=float, default=0.0, help="speed limit (0: none)")
     p.add_argument("--offboard-loss-s", type=float, default=0.5, help="setpoint loss time before HOLD (COM_OF_LOSS_T)")
+    p.add_argument(
+        "--autopilot", default=None, metavar="px4|ardupilot[,...]",
+        help="the vehicles' personality: one for all, or one per vehicle (e.g. px4,px4,ardupilot,ardupilot);"
+        " default: the scenario's [agents] autopilot, else px4",
+    )
+    p.add_argument(
+        "--guid-timeout-s", type=float, default=3.0,
+        help="ArduPilot vehicles: GUID_TIMEOUT, setpoint loss before they stop (default 3)",
+    )
     p.add_argument(
         "--host", default="127.0.0.1",
         help="destination host of agents and ground station; {id} is replaced by the vehicle id"
@@ -114,6 +125,8 @@ def options_from_args(args: argparse.Namespace) -> PlantOptions:
         tau_s=args.tau_s,
         max_speed_m_s=args.max_speed_m_s,
         offboard_loss_s=args.offboard_loss_s,
+        autopilot=_autopilots(args),
+        guided_timeout_s=args.guid_timeout_s,
         host=args.host,
         bind=args.bind,
         agent_port_base=args.agent_port_base,
@@ -127,6 +140,16 @@ def options_from_args(args: argparse.Namespace) -> PlantOptions:
         status_interval_s=args.status_interval_s,
         bundle=not args.no_bundle,
     )
+
+
+def _autopilots(args: argparse.Namespace) -> tuple[str, ...]:
+    if args.autopilot is not None:
+        return tuple(a.strip() for a in args.autopilot.split(","))
+    if args.scenario is not None:
+        from swarm.formation.scenario import load_scenario
+
+        return load_scenario(args.scenario).autopilots or ("px4",)
+    return ("px4",)
 
 
 def run(options: PlantOptions) -> int:

@@ -7,7 +7,8 @@ from collections.abc import Callable
 from typing import Any
 
 from sitl_plant.fleet import CommandIn
-from swarm.mavlink import codec
+from swarm.mavlink import codec, px4
+from swarm.mavlink.conventions import CMD_DO_SET_MODE
 
 __all__ = ["DispatchMixin"]
 
@@ -68,7 +69,7 @@ class DispatchMixin:
                 source_component=fr.compid,
                 is_int=is_int,
             )
-            was = (bool(fleet.armed[i]), int(fleet.mode[i]))
+            was = (bool(fleet.armed[i]), int(fleet.mode[i]), int(fleet.ap_mode[i]))
             result, reply = fleet.handle_command(i, cmd, now)
             self.counters.bump("commands")
             if result != 0:
@@ -86,7 +87,7 @@ class DispatchMixin:
             ]
             out += [pk.message(name, now, **values) for name, values in reply.messages]
             self._send_to(i, out, addr)
-            if (bool(fleet.armed[i]), int(fleet.mode[i])) != was:
+            if (bool(fleet.armed[i]), int(fleet.mode[i]), int(fleet.ap_mode[i])) != was:
                 self._send_heartbeat_now(i, now, addr)
             return
         if msgid == 20:
@@ -133,12 +134,14 @@ class DispatchMixin:
                 self.counters.bump("wrong_target")
                 return
             custom = f["custom_mode"]
-            was = int(fleet.mode[i])
+            was = (int(fleet.mode[i]), int(fleet.ap_mode[i]))
+            # DO_SET_MODE's params: ArduPilot takes the mode number, PX4 its (main, sub) pair.
+            mode_params = (float(custom), 0.0) if fleet.ardupilot[i] else px4.main_sub(custom)
             result, _ = fleet.handle_command(
                 i,
                 CommandIn(
-                    command=176,
-                    params=(float(f["base_mode"]), float((custom >> 16) & 0xFF), float((custom >> 24) & 0xFF), 0.0, 0.0, 0.0, 0.0),
+                    command=CMD_DO_SET_MODE,
+                    params=(float(f["base_mode"]), float(mode_params[0]), float(mode_params[1]), 0.0, 0.0, 0.0, 0.0),
                     target_system=sysid,
                     target_component=1,
                     source_system=fr.sysid,
@@ -149,7 +152,7 @@ class DispatchMixin:
             self.counters.bump("commands")
             if result != 0:
                 self.counters.bump("commands_refused")
-            if int(fleet.mode[i]) != was:
+            if (int(fleet.mode[i]), int(fleet.ap_mode[i])) != was:
                 self._send_heartbeat_now(i, now, addr)
             return
         if msgid in _IGNORED_IDS:

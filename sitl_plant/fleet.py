@@ -12,7 +12,8 @@ Kinematics, per integration step dt (all vehicles at once):
     p     += v_cmd dt + (v_old - v_cmd) tau (1 - exp(-dt/tau))    (exact for a constant v_cmd)
 so with tau = 0 it is the single integrator p' = v of the paper, integrated exactly.
 
-Autopilot behaviour follows PX4 conventions: custom_mode = main << 16 | sub << 24; offboard
+Each vehicle is a PX4 or an ArduPilot Copter (`autopilots`; ArduCopter's behaviour is in
+sitl_plant.arducopter). PX4 behaviour follows PX4 conventions: custom_mode = main << 16 | sub << 24; offboard
 needs a setpoint stream before the switch and falls back to hold (AUTO LOITER) when setpoints
 stop for COM_OF_LOSS_T; takeoff climbs at MPC_TKO_SPEED to MIS_TAKEOFF_ALT (or the AMSL altitude
 of the command) then holds; land descends at MPC_LAND_SPEED and disarms COM_DISARM_LAND after
@@ -22,11 +23,13 @@ touchdown.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from sitl_plant import arducopter
 from sitl_plant.modes import (
     MAV_RESULT,
     MODE_OF_MAIN_SUB,
@@ -35,11 +38,18 @@ from sitl_plant.modes import (
     Mode,
     custom_mode_of,
 )
-from sitl_plant.params import PARAM_NAMES, FleetParams, ParamsMixin, param_table
+from sitl_plant.params import (
+    PARAM_NAMES,
+    FleetParams,
+    ParamsMixin,
+    ardupilot_param_table,
+    param_table,
+)
 from sitl_plant.reports import ReportsMixin
 from swarm.clock import NS_PER_S
+from swarm.errors import VehicleError
 from swarm.geo import Geodetic, geodetic_to_ned, ned_to_geodetic
-from swarm.mavlink import px4
+from swarm.mavlink import ardupilot, px4
 from swarm.mavlink.conventions import (
     CMD_COMPONENT_ARM_DISARM,
     CMD_DO_SET_MODE,
@@ -122,7 +132,9 @@ class Fleet(ParamsMixin, ReportsMixin):
         headings_rad: np.ndarray,
         params: FleetParams,
         boot_ns: int,
+        autopilots: Sequence[str] | None = None,
     ) -> None:
+        """autopilots: per vehicle "px4" (default) or "ardupilot" (sitl_plant.arducopter)."""
         ground = _snap_to_mavlink_grid(params.origin, np.asarray(ground_ned_m, dtype=float).reshape(-1, 3))
         n = ground.shape[0]
         self.n = n
@@ -141,8 +153,21 @@ class Fleet(ParamsMixin, ReportsMixin):
         self.sp_ns = np.full(n, np.iinfo(np.int64).min // 2, dtype=np.int64)
         self.takeoff_alt = np.zeros(n)  # target altitude above home during TAKEOFF
         self.touchdown_ns = np.full(n, -1, dtype=np.int64)
-        self.params_table = [param_table(params, i + 1) for i in range(n)]
-        self.loss_ns = np.full(n, int(params.offboard_loss_s * NS_PER_S), dtype=np.int64)
+        names = list(autopilots) if autopilots is not None else ["px4"] * n
+        if len(names) != n or any(a not in ("px4", "ardupilot") for a in names):
+            raise VehicleError(f"autopilots {names!r}: expected px4 or ardupilot for each of {n} vehicles")
+        self.autopilots = tuple(names)
+        self.ardupilot = np.array([a == "ardupilot" for a in names], dtype=bool)
+        self.ap_mode = np.full(n, ardupilot.STABILIZE, dtype=np.int64)  # ArduCopter's mode number
+        self.sp_active = np.zeros(n, dtype=bool)  # ArduPilot: velocity control running
+        self.ground_since_ns = np.full(n, boot_ns, dtype=np.int64)  # ArduPilot: for DISARM_DELAY
+        self.params_table = [
+            ardupilot_param_table(params, i + 1) if self.ardupilot[i] else param_table(params, i + 1)
+            for i in range(n)
+        ]
+        self.loss_ns = np.where(
+            self.ardupilot, int(params.guided_timeout_s * NS_PER_S), int(params.offboard_loss_s * NS_PER_S)
+        ).astype(np.int64)
         self.takeoff_alt_param = np.full(n, params.takeoff_alt_m)
         self.max_speed = np.full(n, params.max_speed_m_s)
         home_geo = ned_to_geodetic(params.origin, self.home_ned)
@@ -181,14 +206,22 @@ class Fleet(ParamsMixin, ReportsMixin):
         armed = self.armed
         mode = self.mode
         vcmd = np.zeros((self.n, 3))
-        offboard = armed & (mode == Mode.OFFBOARD)
-        vcmd[offboard] = self.sp_vel[offboard]
         alt = self.altitude_m()
+        offboard = armed & (mode == Mode.OFFBOARD)
+        # ArduCopter on the ground (land_complete) does not fly setpoints: it needs a take-off.
+        flying = offboard & ~(self.ardupilot & (alt <= arducopter.GROUNDED_M))
+        vcmd[flying] = self.sp_vel[flying]
         takeoff = armed & (mode == Mode.TAKEOFF)
         if takeoff.any():
             # Climb at the takeoff speed without overshooting the target altitude.
             remaining = np.maximum(self.takeoff_alt[takeoff] - alt[takeoff], 0.0)
             vcmd[takeoff, 2] = -np.minimum(self.params.takeoff_speed_m_s, remaining / dt_s)
+        rtl = armed & (mode == Mode.RTL)
+        if rtl.any():
+            to_home = self.home_ned[rtl, :2] - self.pos[rtl, :2]
+            dist = np.linalg.norm(to_home, axis=1)
+            speed = np.minimum(self.params.rtl_speed_m_s, dist / dt_s)
+            vcmd[rtl, :2] = to_home * (speed / np.maximum(dist, 1e-9))[:, None]
         land = armed & (mode == Mode.LAND)
         if land.any():
             vcmd[land, 2] = np.minimum(self.params.land_speed_m_s, np.maximum(alt[land], 0.0) / dt_s)
@@ -232,7 +265,11 @@ class Fleet(ParamsMixin, ReportsMixin):
         Returns the indices of the vehicles whose mode or arming changed.
         """
         changed: list[int] = []
-        offboard = self.mode == Mode.OFFBOARD
+        alt = self.altitude_m()
+        if self.ardupilot.any():
+            arducopter.supervise(self, now_ns, alt, changed)
+        px4 = ~self.ardupilot
+        offboard = px4 & (self.mode == Mode.OFFBOARD)
         if offboard.any():
             lost = offboard & (now_ns - self.sp_ns > self.loss_ns)
             for i in np.flatnonzero(lost):
@@ -240,8 +277,7 @@ class Fleet(ParamsMixin, ReportsMixin):
                 changed.append(int(i))
                 self._count("offboard_loss")
                 self._event(int(i), "offboard setpoints lost: HOLD (failsafe)")
-        alt = self.altitude_m()
-        takeoff = self.mode == Mode.TAKEOFF
+        takeoff = px4 & (self.mode == Mode.TAKEOFF)
         if takeoff.any():
             done = takeoff & self.armed & (alt >= self.takeoff_alt - 1e-3)
             for i in np.flatnonzero(done):
@@ -273,6 +309,8 @@ class Fleet(ParamsMixin, ReportsMixin):
         stream before switching to OFFBOARD, as PX4 requires); it moves the vehicle only when
         armed in OFFBOARD.
         """
+        if self.ardupilot[i]:
+            return arducopter.handle_setpoint(self, i, f, now_ns)
         if f["target_system"] != i + 1 or f["target_component"] not in (0, 1):
             return "wrong_target"
         frame = f["coordinate_frame"]
@@ -307,7 +345,10 @@ class Fleet(ParamsMixin, ReportsMixin):
         reply = Reply()
         c = cmd.command
         p = cmd.params
-        if c == CMD_COMPONENT_ARM_DISARM:
+        special = arducopter.handle_command(self, i, cmd, now_ns) if self.ardupilot[i] else None
+        if special is not None:
+            result = special
+        elif c == CMD_COMPONENT_ARM_DISARM:
             result = self._arm_disarm(i, p[0], p[1])
         elif c == CMD_DO_SET_MODE:
             result = self._set_mode(i, p[0], p[1], p[2], now_ns)

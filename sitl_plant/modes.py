@@ -1,7 +1,7 @@
 """The plant's flight modes and how PX4 numbers them (the numbers come from swarm.mavlink.px4).
 
-`Mode` is what a simulated vehicle does (hold, follow setpoints, climb, descend); the tables map
-it to the custom_mode of the autopilot the vehicle impersonates, and back.
+`Mode` is what a simulated vehicle does (hold, follow setpoints, climb, descend, return); the
+tables here map it to PX4's custom_mode and back (ArduPilot vehicles: sitl_plant.arducopter).
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ class Mode(IntEnum):
     TAKEOFF = 2
     LAND = 3
     POSCTL = 4  # without sticks it holds like LOITER
+    RTL = 5  # fly home at the current altitude, then land (ArduPilot vehicles)
 
 
 # (main mode, sub mode) of the PX4 custom mode.
@@ -50,6 +51,7 @@ BASE_FLAGS = {
     Mode.LAND: 4 | 8 | 16,
     Mode.OFFBOARD: 4 | 8 | 16,
     Mode.POSCTL: 64 | 16 | 8,  # manual input | stabilize | guided
+    Mode.RTL: 4 | 8 | 16,
 }
 
 

@@ -1,4 +1,5 @@
-"""The SITL plant process: N simulated PX4 vehicles behind real UDP MAVLink, truth on Zenoh.
+"""The SITL plant process: N simulated PX4 or ArduPilot Copter vehicles behind real UDP MAVLink,
+truth on Zenoh.
 
 One thread, one selector over one nonblocking UDP socket per vehicle (the loop here; socket I/O
 and telemetry packing in sitl_plant.radio; message handling in sitl_plant.dispatch):
@@ -13,7 +14,7 @@ and telemetry packing in sitl_plant.radio; message handling in sitl_plant.dispat
 Each vehicle reads at most `rx_budget` datagrams per wake-up, so a flood on one port can neither
 stall the simulation nor starve the other vehicles (the kernel drops the excess).
 
-Ports (PX4 SITL convention): vehicle i (system id i, component 1) listens on
+Ports (PX4 SITL convention, the same for both personalities): vehicle i (system id i, component 1) listens on
 plant_port_base+i-1 and sends to host:agent_port_base+i-1, and to host:gcs_port (0 = none) so a
 ground station sees the whole swarm. Replies (COMMAND_ACK, PARAM_VALUE, requested messages) go
 to the address the request came from.
@@ -86,6 +87,13 @@ class PlantOptions:
     rx_budget: int = 64
     ground_ned_m: tuple[tuple[float, float, float], ...] | None = None  # overrides grid/scenario
     headings_rad: tuple[float, ...] | None = None
+    # "px4" or "ardupilot" for every vehicle, or one per vehicle (a mixed fleet).
+    autopilot: tuple[str, ...] = ("px4",)
+    guided_timeout_s: float = 3.0  # ArduPilot vehicles' GUID_TIMEOUT
+
+    def autopilots(self) -> tuple[str, ...]:
+        """The personality of each vehicle 1..n."""
+        return self.autopilot * self.vehicles if len(self.autopilot) == 1 else self.autopilot
 
     def validate(self) -> None:
         def bad(name: str, value: object, why: str) -> None:
@@ -105,6 +113,15 @@ class PlantOptions:
                 bad(name, v, "must be a finite number >= 0")
         if self.offboard_loss_s <= 0:
             bad("offboard_loss_s", self.offboard_loss_s, "must be > 0")
+        if not (math.isfinite(self.guided_timeout_s) and self.guided_timeout_s > 0):
+            bad("guid_timeout_s", self.guided_timeout_s, "must be > 0")
+        names = ",".join(self.autopilot)
+        if len(self.autopilot) not in (1, self.vehicles):
+            bad("autopilot", names, f"give one autopilot or one per vehicle ({self.vehicles})")
+        for k, name in enumerate(self.autopilot):
+            if name not in ("px4", "ardupilot"):
+                where = f" (vehicle {k + 1})" if len(self.autopilot) > 1 else ""
+                bad("autopilot", names, f"{name!r}{where} is neither px4 nor ardupilot")
         for name in ("agent_port_base", "plant_port_base"):
             v = getattr(self, name)
             if not (1 <= v and v + self.vehicles - 1 <= 65535):
@@ -163,10 +180,11 @@ class Plant(DispatchMixin, RadioMixin):
             tau_s=cfg.tau_s,
             max_speed_m_s=cfg.max_speed_m_s,
             offboard_loss_s=cfg.offboard_loss_s,
+            guided_timeout_s=cfg.guided_timeout_s,
             origin=cfg.origin,
         )
         self.boot_ns = self.clock.now_ns()
-        self.fleet = Fleet(ground, headings, params, self.boot_ns)
+        self.fleet = Fleet(ground, headings, params, self.boot_ns, cfg.autopilots())
         ids = range(1, self.n + 1)
         key_of = signing.load_keys(cfg.mavlink_key, ids) if cfg.mavlink_key else {}
         self._signing = [codec.Signing(key_of[i]) if i in key_of else None for i in ids]
@@ -461,6 +479,7 @@ class Plant(DispatchMixin, RadioMixin):
             "signing": any(s is not None for s in self._signing),
             "zenoh": self._session is not None,
             "fleet": self.cfg.fleet,
+            "autopilots": list(self.fleet.autopilots),
             "home_ned_m": self.fleet.home_ned.tolist(),
             "headings_rad": self.fleet.yaw.tolist(),
         }

@@ -1,5 +1,6 @@
 """What a simulated vehicle reports: HEARTBEAT, AUTOPILOT_VERSION, HOME_POSITION and the 1 Hz
-status messages (PX4's fields), as (message name, fields) for the plant's codec."""
+status messages, as (message name, fields) for the plant's codec (PX4's fields; ArduPilot
+vehicles' HEARTBEAT and AUTOPILOT_VERSION from sitl_plant.arducopter)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from sitl_plant import arducopter
 from sitl_plant.modes import BASE_FLAGS, Mode, custom_mode_of
 from swarm.geo import Geodetic, ned_to_geodetic
 from swarm.mavlink.conventions import (
@@ -25,6 +27,7 @@ class ReportsMixin:
 
     mode: np.ndarray
     armed: np.ndarray
+    ardupilot: np.ndarray
     pos: np.ndarray
     vel: np.ndarray
     home_geo: Geodetic
@@ -32,6 +35,8 @@ class ReportsMixin:
     params: Any  # FleetParams; landed_state() is the Fleet's
 
     def heartbeat(self, i: int) -> tuple[str, dict[str, Any]]:
+        if self.ardupilot[i]:
+            return arducopter.heartbeat(self, i)  # type: ignore[arg-type]
         mode = Mode(int(self.mode[i]))
         armed = bool(self.armed[i])
         return (
@@ -47,6 +52,8 @@ class ReportsMixin:
         )
 
     def autopilot_version(self, i: int) -> tuple[str, dict[str, Any]]:
+        if self.ardupilot[i]:
+            return arducopter.autopilot_version(self, i)  # type: ignore[arg-type]
         capabilities = (
             0x0008  # COMMAND_INT
             | 0x0080  # SET_POSITION_TARGET_LOCAL_NED

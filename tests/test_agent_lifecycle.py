@@ -91,7 +91,9 @@ class FakeLink:
 
     def __init__(self, clock) -> None:
         from swarm.mavlink.link import LinkStats
+        from swarm.mavlink.px4 import PX4
 
+        self.autopilot = PX4
         self.clock = clock
         self.on_state = None
         self.stats = LinkStats()

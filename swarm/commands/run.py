@@ -59,6 +59,7 @@ class RunPlan:
     # --secure: per-identity Zenoh client configs (router ACL) and per-vehicle MAVLink keys
     secure_configs: dict[str, Path] | None = None
     mavlink_keys: Path | None = None
+    autopilots: tuple[str, ...] = ()  # scenario [agents] autopilot, per agent (empty: PX4)
     view_port: int | None = None  # --view: a `swarm view` child serves Foxglove on this port
     gcs_port: int = 0  # --gcs-port: the plant's ground-station port (QGroundControl), 0: off
 
@@ -114,7 +115,9 @@ def plan_commands(plan: RunPlan) -> list[Child]:
             "plant",
             _py("sitl_plant")
             + ["--vehicles", str(len(plan.agents)), "--fleet", plan.fleet]
-            + ["--scenario", str(plan.scenario), "--gcs-port", str(plan.gcs_port)]
+            + ["--scenario", str(plan.scenario)]
+            + (["--autopilot", ",".join(plan.autopilots)] if plan.autopilots else [])
+            + ["--gcs-port", str(plan.gcs_port)]
             + ports
             + key_args(None)
             + zargs("plant"),
@@ -126,6 +129,7 @@ def plan_commands(plan: RunPlan) -> list[Child]:
                 f"agent{agent_id}",
                 _py("agent_proc")
                 + ["--fleet", plan.fleet, "--id", str(agent_id)]
+                + (["--autopilot", plan.autopilots[agent_id - 1]] if plan.autopilots else [])
                 + ports
                 + key_args(agent_id)
                 + zargs(f"agent{agent_id}"),
@@ -405,6 +409,7 @@ def run(args: argparse.Namespace, scenario_path: Path) -> int:
         plant_port_base=args.plant_port_base,
         secure_configs=secure_configs,
         mavlink_keys=mavlink_keys,
+        autopilots=tuple(scenario.autopilots),
         view_port=args.view,
         gcs_port=args.gcs_port,
     )

@@ -94,6 +94,8 @@ class _Agents(_Section):
     # tick, 0.5 = the middle of the zero-order hold the vehicle then flies (a second-order hold
     # error instead of a first-order one: 0.0087 m -> 0.0020 m on the paper square at 50 Hz).
     hold_lead: float = 0.5
+    # The vehicles' autopilot: "px4" or "ardupilot" for all, or one per agent (a mixed fleet).
+    autopilot: str | list[str] = "px4"
 
 
 class _File(_Section):
@@ -107,6 +109,20 @@ class _File(_Section):
     parameters: _Parameters = msgspec.field(default_factory=_Parameters)
     initial: _Initial = msgspec.field(default_factory=_Initial)
     agents: _Agents = msgspec.field(default_factory=_Agents)
+
+
+AUTOPILOTS = ("px4", "ardupilot")
+
+
+def _autopilots(value: str | list[str], n: int) -> tuple[str, ...]:
+    names = [value] * n if isinstance(value, str) else list(value)
+    if len(names) != n:
+        raise ScenarioError(f"agents.autopilot has {len(names)} entries for {n} agents (give one, or one per agent)")
+    for k, name in enumerate(names):
+        if name not in AUTOPILOTS:
+            where = "" if isinstance(value, str) else f"[{k}]"
+            raise ScenarioError(f"agents.autopilot{where} = {name!r}: expected one of {', '.join(AUTOPILOTS)}")
+    return tuple(names)
 
 
 # --- the validated scenario -----------------------------------------------------------------
@@ -134,6 +150,7 @@ class Scenario:
     neighbour_timeout_s: float
     rigidity: RigidityReport
     hold_lead: float = 0.5  # fraction of the control period the law is evaluated ahead (asked)
+    autopilots: tuple[str, ...] = ()  # per agent: "px4" | "ardupilot" (empty: all px4)
     loop_gain: float = 0.0  # T c lambda_max: the sampled loop's fastest mode (fastest_mode)
     source_toml: str = ""
     path: Path | None = None
@@ -416,6 +433,7 @@ def _validate(file: _File, text: str, path: Path | None) -> Scenario:
         altitude_m=altitude_m,
         neighbour_timeout_s=timeout_s,
         hold_lead=hold_lead,
+        autopilots=_autopilots(agents.autopilot, positions.shape[0]),
         loop_gain=loop_gain,
         rigidity=report,
         source_toml=text,
