@@ -12,25 +12,40 @@ pymavlink connection string is used as is; then --mavlink-out pins the replies t
 
 from __future__ import annotations
 
-import argparse
-import logging
-import signal
-import sys
-import threading
+import os
 
-from agent_proc.agent import AgentOptions
-from agent_proc.process import run
-from swarm.errors import SwarmError
-from swarm.mavlink.autopilot import AUTOPILOT_CHOICES
-from swarm.mavlink.conventions import (
+# Read once, when numpy, zenoh and pymavlink are first imported (so before any of them): one
+# OpenBLAS thread (the agent's vectors have 2-3 elements), Zenoh's runtimes handed over to one
+# worker thread (an agent has a handful of keys), and pymavlink's `common` dialect (all the link
+# uses) instead of the `all` dialect mavutil loads by default. The environment still wins.
+AGENT_ENVIRONMENT = {
+    "OPENBLAS_NUM_THREADS": "1",
+    "ZENOH_RUNTIME": "(app:(worker_threads:1),acc:(handover:app),tx:(handover:app),"
+    "rx:(handover:app),net:(handover:app))",
+    "MAVLINK_DIALECT": "common",
+}
+for _name, _value in AGENT_ENVIRONMENT.items():
+    os.environ.setdefault(_name, _value)
+
+import argparse  # noqa: E402
+import logging  # noqa: E402
+import signal  # noqa: E402
+import sys  # noqa: E402
+import threading  # noqa: E402
+
+from agent_proc.agent import AgentOptions  # noqa: E402
+from agent_proc.process import run  # noqa: E402
+from swarm.errors import SwarmError  # noqa: E402
+from swarm.mavlink.autopilot import AUTOPILOT_CHOICES  # noqa: E402
+from swarm.mavlink.conventions import (  # noqa: E402
     DEFAULT_AGENT_PORT_BASE,
     DEFAULT_PLANT_PORT_BASE,
     default_connection,
     default_out,
     parse_out,
 )
-from swarm.mavlink.signing import load_key
-from swarm.net import transport
+from swarm.mavlink.signing import load_key  # noqa: E402
+from swarm.net import transport  # noqa: E402
 
 __all__ = ["main", "build_parser", "options_from_args"]
 
@@ -77,6 +92,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--fault-delay-ms", type=float, default=0.0, metavar="MS",
         help="experiments: hold every received neighbour state back by MS milliseconds",
     )
+    parser.add_argument(
+        "--lockstep", action="store_true",
+        help="simulated time from a lockstep plant (swarm-plant --lockstep): tick on its telemetry",
+    )
+    parser.add_argument(
+        "--lockstep-timeout", type=float, default=5.0, metavar="S",
+        help="lockstep: wall seconds to wait for a neighbour's state of the current tick (default 5)",
+    )
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     transport.add_zenoh_args(parser)
     return parser
@@ -94,6 +117,10 @@ def options_from_args(args: argparse.Namespace) -> AgentOptions:
             args.agent_id, args.plant_port_base
         )
     sysid = args.agent_id if args.vehicle_sysid is None else (args.vehicle_sysid or None)
+    if args.lockstep:
+        problem = lockstep_link_problem(connection, out)
+        if problem:
+            raise SwarmError(f"--lockstep with --mavlink {connection}: {problem}")
     faults = transport.FaultInjection(
         drop_ratio=args.fault_drop, delay_s=args.fault_delay_ms / 1e3, seed=args.agent_id
     )
@@ -109,7 +136,26 @@ def options_from_args(args: argparse.Namespace) -> AgentOptions:
         on_exit=args.on_exit,
         vehicle_timeout_s=args.vehicle_timeout,
         faults=faults if faults.active else None,
+        lockstep=args.lockstep,
+        lockstep_timeout_s=args.lockstep_timeout,
     )
+
+
+_LOOPBACK = ("127.", "localhost", "::1")
+
+
+def lockstep_link_problem(connection: str, out: tuple[str, int] | None) -> str:
+    """Why this MAVLink link cannot be a lockstep plant ('' if it can): real vehicles do not wait,
+    so lockstep takes only UDP on this machine (a serial port or another host is a real link)."""
+    scheme, _, rest = connection.partition(":")
+    if scheme not in ("udpin", "udp", "udpout", "udpbcast"):
+        return "lockstep needs the SITL plant over UDP on this machine; a serial or TCP link is a real autopilot"
+    host = rest.rsplit(":", 1)[0]
+    if scheme in ("udpout", "udpbcast") and not host.startswith(_LOOPBACK):
+        return f"{host} is not this machine: real vehicles do not wait for a lockstep barrier"
+    if out is not None and not out[0].startswith(_LOOPBACK):
+        return f"--mavlink-out {out[0]} is not this machine: real vehicles do not wait for a lockstep barrier"
+    return ""
 
 
 def main(argv: list[str] | None = None) -> int:

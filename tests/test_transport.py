@@ -169,8 +169,20 @@ def test_malformed_payloads_are_counted_and_dropped(session, fleet):
         other.put(keys.agent_state(fleet, 2), encode(good))
         wait_for(lambda: cache.poll().get(2), 5, "the good state after the garbage")
     n = len(garbage)
-    wait_for(lambda: counter.counts.get("FleetCommand", 0) >= 2 * n, 5, "commands counted")
-    wait_for(lambda: watcher_counter.total >= n, 5, "acks counted")
+    # Inboxes decode (and count) when drained; the garbage drains to nothing.
+    inbox_msgs: list = []
+
+    def commands_counted() -> bool:
+        inbox_msgs.extend(inbox.drain() + listener.drain())
+        return counter.counts.get("FleetCommand", 0) >= 2 * n
+
+    def acks_counted() -> bool:
+        inbox_msgs.extend(acks.drain())
+        return watcher_counter.total >= n
+
+    wait_for(commands_counted, 5, "commands counted")
+    wait_for(acks_counted, 5, "acks counted")
+    assert inbox_msgs == []
     assert counter.counts["AgentState"] == n + 2
     assert set(cache.poll()) - {4} == {2}  # 4: a late copy of the connection probe
     assert inbox.drain() == [] and listener.drain() == [] and acks.drain() == []

@@ -289,7 +289,11 @@ class LatestCache(_Declared, Generic[_T]):
 
 
 class Inbox(_Declared, Generic[_T]):
-    """FIFO of decoded messages filled from a callback (appending never blocks)."""
+    """FIFO of decoded messages from a RingChannel, drained by the caller's thread (no callback
+    thread: a Python callable given to declare_subscriber costs a Python thread per subscriber).
+    A full channel drops the oldest sample (capacity maxlen), never blocking the session."""
+
+    _WAIT_POLL_S = 0.005
 
     def __init__(
         self,
@@ -302,32 +306,47 @@ class Inbox(_Declared, Generic[_T]):
         self._type = msg_type
         self._counter = counter
         self._queue: deque[tuple[str, _T]] = deque(maxlen=maxlen)
-        self._event = threading.Event()
-        self._sub = session.declare_subscriber(keyexpr, self._on_sample)
+        self._lock = threading.Lock()
+        self._sub = session.declare_subscriber(keyexpr, zenoh.handlers.RingChannel(maxlen))
         self._declare(self._sub)
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        try:
-            msg = decode(_payload(sample), self._type)
-        except WireError as exc:
-            self._counter.count(self._type.__name__, str(exc))
+    def _pull(self) -> None:
+        """Decode what the channel holds into the queue (malformed payloads are counted)."""
+        if not self._declared:
             return
-        except Exception as exc:  # never raise into the Zenoh runtime
-            self._counter.count(self._type.__name__, repr(exc))
-            return
-        self._queue.append((str(sample.key_expr), msg))
-        self._event.set()
+        with self._lock:
+            while True:
+                sample = self._sub.try_recv()
+                if sample is None:
+                    return
+                try:
+                    msg = decode(_payload(sample), self._type)
+                except WireError as exc:
+                    self._counter.count(self._type.__name__, str(exc))
+                    continue
+                except Exception as exc:  # a malformed sample never stops the drain
+                    self._counter.count(self._type.__name__, repr(exc))
+                    continue
+                self._queue.append((str(sample.key_expr), msg))
 
     def drain(self) -> list[tuple[str, _T]]:
+        self._pull()
         out = []
         while self._queue:
             out.append(self._queue.popleft())
-        self._event.clear()
         return out
 
     def wait(self, timeout_s: float) -> bool:
-        """Block (outside any callback) until something arrived or the timeout passed."""
-        return self._event.wait(timeout_s)
+        """Block until something arrived or the timeout passed (polls the channel)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self._pull()
+            if self._queue:
+                return True
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            time.sleep(min(self._WAIT_POLL_S, left))
 
 
 def serve_config(
@@ -469,7 +488,9 @@ def declare_alive(session: zenoh.Session, fleet: str, role: str, ident: int | st
 
 
 class LivelinessWatcher(_Declared):
-    """Which processes of a role are alive, with timestamped join/leave events."""
+    """Which processes of a role are alive, with timestamped join/leave events (from a
+    RingChannel drained by alive()/events(); no callback thread). An event's stamp is when the
+    caller saw it, at most one call late."""
 
     def __init__(self, session: zenoh.Session, fleet: str, role: str) -> None:
         self.role = role
@@ -477,17 +498,22 @@ class LivelinessWatcher(_Declared):
         self._alive: set[str] = set()
         self._events: deque[tuple[str, bool, int]] = deque(maxlen=10_000)
         self._sub = session.liveliness().declare_subscriber(
-            keys.alive_role(fleet, role), self._on_sample, history=True
+            keys.alive_role(fleet, role), zenoh.handlers.RingChannel(10_000), history=True
         )
         self._declare(self._sub)
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        parsed = keys.parse_alive(str(sample.key_expr))
-        if parsed is None:
+    def _pull(self) -> None:
+        if not self._declared:
             return
-        ident = parsed[1]
-        is_alive = sample.kind == zenoh.SampleKind.PUT
-        with self._lock:
+        while True:
+            sample = self._sub.try_recv()
+            if sample is None:
+                return
+            parsed = keys.parse_alive(str(sample.key_expr))
+            if parsed is None:
+                continue
+            ident = parsed[1]
+            is_alive = sample.kind == zenoh.SampleKind.PUT
             if is_alive:
                 self._alive.add(ident)
             else:
@@ -496,11 +522,12 @@ class LivelinessWatcher(_Declared):
 
     def alive(self) -> set[str]:
         with self._lock:
+            self._pull()
             return set(self._alive)
 
     def events(self) -> list[tuple[str, bool, int]]:
         with self._lock:
+            self._pull()
             out = list(self._events)
             self._events.clear()
             return out
-
