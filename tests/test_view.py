@@ -16,7 +16,7 @@ import pytest
 from foxglove_client import SUBPROTOCOLS, decode_message, watch
 from support import REPO, free_port_base, new_fleet
 
-from swarm.messages import AgentState, DesignRecord, TruthFrame, TruthVehicle, encode
+from swarm.messages import AgentState, TruthFrame, TruthVehicle, encode
 from swarm.net import keys
 from swarm.recording.live import LiveFeed, LiveServer, log_formats, stream_log
 from swarm.recording.mcap_io import fleet_of_topic, iter_records, message_type_for_key
@@ -82,7 +82,7 @@ def test_a_late_viewer_gets_the_design_and_the_latest_state_at_once():
         and sum(i.startswith("edge/") for i in ids) == 5
     )
     assert {keys.viz_poses(fleet), keys.plant_truth(fleet)} <= set(got)
-    assert DesignRecord and feed.undecodable == 0
+    assert feed.undecodable == 0
 
 
 def test_stream_log_sends_the_whole_log_in_order_to_a_subscribed_viewer():
