@@ -92,6 +92,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--fault-delay-ms", type=float, default=0.0, metavar="MS",
         help="experiments: hold every received neighbour state back by MS milliseconds",
     )
+    parser.add_argument(
+        "--lockstep", action="store_true",
+        help="simulated time from a lockstep plant (swarm-plant --lockstep): tick on its telemetry",
+    )
+    parser.add_argument(
+        "--lockstep-timeout", type=float, default=5.0, metavar="S",
+        help="lockstep: wall seconds to wait for a neighbour's state of the current tick (default 5)",
+    )
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     transport.add_zenoh_args(parser)
     return parser
@@ -109,6 +117,10 @@ def options_from_args(args: argparse.Namespace) -> AgentOptions:
             args.agent_id, args.plant_port_base
         )
     sysid = args.agent_id if args.vehicle_sysid is None else (args.vehicle_sysid or None)
+    if args.lockstep:
+        problem = lockstep_link_problem(connection, out)
+        if problem:
+            raise SwarmError(f"--lockstep with --mavlink {connection}: {problem}")
     faults = transport.FaultInjection(
         drop_ratio=args.fault_drop, delay_s=args.fault_delay_ms / 1e3, seed=args.agent_id
     )
@@ -124,7 +136,26 @@ def options_from_args(args: argparse.Namespace) -> AgentOptions:
         on_exit=args.on_exit,
         vehicle_timeout_s=args.vehicle_timeout,
         faults=faults if faults.active else None,
+        lockstep=args.lockstep,
+        lockstep_timeout_s=args.lockstep_timeout,
     )
+
+
+_LOOPBACK = ("127.", "localhost", "::1")
+
+
+def lockstep_link_problem(connection: str, out: tuple[str, int] | None) -> str:
+    """Why this MAVLink link cannot be a lockstep plant ('' if it can): real vehicles do not wait,
+    so lockstep takes only UDP on this machine (a serial port or another host is a real link)."""
+    scheme, _, rest = connection.partition(":")
+    if scheme not in ("udpin", "udp", "udpout", "udpbcast"):
+        return "lockstep needs the SITL plant over UDP on this machine; a serial or TCP link is a real autopilot"
+    host = rest.rsplit(":", 1)[0]
+    if scheme in ("udpout", "udpbcast") and not host.startswith(_LOOPBACK):
+        return f"{host} is not this machine: real vehicles do not wait for a lockstep barrier"
+    if out is not None and not out[0].startswith(_LOOPBACK):
+        return f"--mavlink-out {out[0]} is not this machine: real vehicles do not wait for a lockstep barrier"
+    return ""
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -29,12 +29,13 @@ from __future__ import annotations
 import contextlib
 import logging
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from agent_proc.exchange import StateExchange
 from agent_proc.lifecycle import OFFBOARD_PHASES, Phase, refusal
-from swarm.clock import NS_PER_S, Clock, WallClock
+from swarm.clock import NS_PER_S, SIM_EPOCH_NS, Clock, WallClock
 from swarm.errors import SwarmError, VehicleError, WireError
 from swarm.formation import control
 from swarm.mavlink.link import VehicleLink, VehicleState
@@ -84,6 +85,9 @@ class AgentOptions:
     vehicle_timeout_s: float = 60.0
     default_rate_hz: float = 50.0
     faults: transport.FaultInjection | None = None  # experiments: drop/delay neighbour states
+    # Lockstep simulated time (the plant's): see Agent.run_lockstep.
+    lockstep: bool = False
+    lockstep_timeout_s: float = 5.0  # wall seconds to wait for a neighbour's state of this tick
 
 
 class Agent:
@@ -127,12 +131,15 @@ class Agent:
         self._rate_ticks = (0, 0)
         self._deadline_misses = 0
         self._ticks = 0
+        self._setpoints_at_tick = 0
         self._last_data_age_s = 0.0
         self._stale: list[int] = []
         self._climb_by_command = False  # ArduPilot: NAV_TAKEOFF climbs, no setpoints until ready
         self._prev_control_ns: int | None = None
         self._recover_t0_ns: int | None = None  # the mission t0 to go back to after a failure
         self._recover_tried_ns: int | None = None
+        self._engaged = False  # lockstep: holds a configuration and the mission schedule
+        self._late_neighbours: set[int] = set()  # lockstep: waited out once, not waited for again
 
         f, me = self.fleet, self.me
         # Everything declared on the session, released in reverse order by shutdown().
@@ -228,6 +235,9 @@ class Agent:
     def _on_vehicle_state(self, vs: VehicleState) -> None:
         if not self.stop.is_set():
             self.states.publish_own(vs)
+        advance = getattr(self.clock, "advance_to", None)
+        if advance is not None and self.opts.lockstep:
+            advance(vs.stamp_ns)  # lockstep: the telemetry's sim time is this agent's time
 
     # --- the loop ------------------------------------------------------------------------------
 
@@ -237,6 +247,8 @@ class Agent:
 
     def run(self) -> int:
         """Tick until stop is set; returns the exit code (0 on a requested stop)."""
+        if self.opts.lockstep:
+            return self.run_lockstep()
         self._publish_status(force=True)
         next_ns = self.clock.now_ns()
         while not self.stop.is_set():
@@ -260,8 +272,95 @@ class Agent:
                 next_ns += skipped * period
         return 0
 
+    def run_lockstep(self) -> int:
+        """Lockstep: tick on the plant's sim time, each tick closed by exactly one setpoint.
+
+        Until the agent holds its configuration and the mission schedule (a takeoff or start
+        command), it ticks on wall time and sends nothing: sim time stands while the ground
+        station uploads. From then on each tick waits for the telemetry of its instant
+        (clock.sleep_until_ns) and ends with one setpoint stamped with that instant: the control
+        law's, or a bare tick (link.send_tick) when this agent does not fly, so the plant never
+        waits on an idle agent. The plant advances one period per step, so the next tick is
+        this tick's instant + period (telemetry of the next instant may arrive during this tick,
+        once our setpoint is out: the clock is read once, at the tick's start); after a drop
+        (the plant went on without us) the next tick is the plant's current instant.
+        """
+        self._publish_status(force=True)
+        clock = self.clock
+        next_ns = clock.now_ns()
+        while not self.stop.is_set():
+            if not self._engaged:
+                self.stop.wait(self.period_ns() / NS_PER_S)
+                if self.stop.is_set():
+                    break
+                tick_ns = clock.now_ns()
+                self.tick()
+                self._engaged = self.config is not None and (
+                    self.phase not in ("waiting_config", "configured") or self.pending_t0_ns is not None
+                )
+                if self._engaged:
+                    self._close_tick(tick_ns)
+                    next_ns = tick_ns + self.period_ns()
+                continue
+            clock.sleep_until_ns(next_ns)
+            if self.stop.is_set():
+                break
+            tick_ns = clock.now_ns()
+            self.tick()
+            self._close_tick(tick_ns)
+            next_ns = tick_ns + self.period_ns()
+        return 0
+
+    def _close_tick(self, tick_ns: int) -> None:
+        """Lockstep: the tick ends with a setpoint stamped with its instant (a bare tick if the
+        tick sent none)."""
+        if self.link.setpoints_sent == self._setpoints_at_tick:
+            try:
+                self.link.send_tick((tick_ns - SIM_EPOCH_NS) // 1_000_000)
+            except VehicleError as exc:
+                _log.warning("lockstep tick: %s", exc)
+
+    def _await_neighbours(self, cfg: AgentConfig, t_ns: int) -> None:
+        """Lockstep: before computing the tick at t_ns, wait until each live neighbour's state
+        for t_ns is here. Waited for: neighbours whose last state is from the previous tick (they
+        are publishing); not: those whose liveliness is gone or that stopped publishing (the
+        staleness logic, in sim time, decides the hold). A neighbour that does not come within
+        lockstep_timeout_s of wall time is waited out once and not again until it catches up."""
+        period = self.period_ns()
+        deadline = time.monotonic() + self.opts.lockstep_timeout_s
+        delay = 0.0002
+        wanted = control.neighbours_of(cfg)
+        while not self.stop.is_set():
+            states = self.states.neighbour_states()
+            alive = self.liveliness.alive()
+            missing = []
+            for nid in wanted:
+                st = states.get(nid)
+                if st is not None and st.stamp_ns >= t_ns:
+                    self._late_neighbours.discard(nid)
+                    continue
+                if str(nid) not in alive or nid in self._late_neighbours:
+                    continue
+                if st is not None and st.stamp_ns < t_ns - period:
+                    continue  # not publishing (error, stopped): nothing to wait for
+                missing.append(nid)
+            if not missing:
+                return
+            if time.monotonic() >= deadline:
+                _log.warning(
+                    "lockstep: no state of neighbours %s for sim t = %.3f s within %g s (wall):"
+                    " computing without them", missing, (t_ns - SIM_EPOCH_NS) / 1e9,
+                    self.opts.lockstep_timeout_s,
+                )
+                self._late_neighbours.update(missing)
+                return
+            time.sleep(delay)
+            delay = min(delay * 2, 0.005)
+
     def tick(self, deadline_missed: bool = False) -> None:
         self._ticks += 1
+        if self.opts.lockstep:
+            self._setpoints_at_tick = self.link.setpoints_sent
         if deadline_missed:
             self._deadline_misses += 1
         own = self.states.take_own(self.link.state)
@@ -321,6 +420,10 @@ class Agent:
         assert self.t0_ns is not None
         neighbours = self.states.neighbour_states()
         alive = self.liveliness.alive()
+        if self.opts.lockstep:
+            self._await_neighbours(cfg, self.clock.now_ns())
+            neighbours = self.states.neighbour_states()
+            alive = self.liveliness.alive()
         not_alive = [n for n in control.neighbours_of(cfg) if str(n) not in alive]
         control_ns = self.clock.now_ns()
         out = control.compute_command(

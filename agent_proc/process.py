@@ -14,7 +14,7 @@ import threading
 import time
 
 from agent_proc.agent import Agent, AgentOptions
-from swarm.clock import Clock, WallClock
+from swarm.clock import SIM_EPOCH_NS, Clock, LockstepClock, WallClock
 from swarm.errors import VehicleError
 from swarm.mavlink.link import VehicleLink
 from swarm.messages import AgentStatus
@@ -50,7 +50,11 @@ def run(
     0 stopped on request, 1 the vehicle never answered."""
     opts = options
     stop = stop or threading.Event()
-    clock = clock or WallClock()
+    if clock is None:
+        # Lockstep: the agent's time is the plant's (its telemetry moves the clock); the link
+        # keeps the wall clock for receive times and heartbeat ages.
+        clock = LockstepClock(stop) if opts.lockstep else WallClock()
+    link_clock = WallClock() if isinstance(clock, LockstepClock) else clock
     keys.validate_fleet(opts.fleet)
     with (
         transport.open_session(opts.zenoh, lease_ms=transport.AGENT_LEASE_MS) as session,
@@ -71,8 +75,9 @@ def run(
             out=opts.mavlink_out,
             system_id=opts.vehicle_sysid,
             key=opts.mavlink_key,
-            clock=clock,
+            clock=link_clock,
             autopilot=opts.autopilot,
+            sim_epoch_ns=SIM_EPOCH_NS if opts.lockstep else None,
         )
         with link:
             early_status("connecting")

@@ -72,6 +72,11 @@ def _common(parser: argparse.ArgumentParser) -> None:
         help="t0 = now + S when starting, so every agent starts s(t) at 0 together (default 1)",
     )
     parser.add_argument("--land", action="store_true", help="run: land after the stop")
+    parser.add_argument(
+        "--lockstep", action="store_true",
+        help="the plant runs lockstep sim time: read time on swarm/<fleet>/clock and send the whole"
+        " schedule (start with t0 = now + a take-off budget) before sim time moves",
+    )
     transport.add_zenoh_args(parser)
 
 
@@ -121,6 +126,7 @@ def _options(args: argparse.Namespace) -> GroundOptions:
         start_delay_s=args.start_delay,
         land=args.land,
         zenoh=transport.ZenohOptions.from_args(args),
+        lockstep=args.lockstep,
     )
 
 

@@ -18,6 +18,7 @@ ground station can monitor, hold or stop it later.
 
 from __future__ import annotations
 
+import math
 import signal
 import sys
 import threading
@@ -48,8 +49,9 @@ from ground_station.station import (
     DEFAULT_TIMEOUT_S,
     GroundStation,
 )
-from swarm.clock import NS_PER_S
+from swarm.clock import NS_PER_S, SIM_EPOCH_NS
 from swarm.messages import AgentConfig
+from swarm.net import keys
 from swarm.net.transport import ZenohOptions
 
 __all__ = [
@@ -85,6 +87,7 @@ class GroundOptions:
     start_delay_s: float = 1.0
     land: bool = False
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
+    lockstep: bool = False  # sim time from the plant's clock key; the schedule sent up front
 
 
 class Interrupted(GroundError):
@@ -236,6 +239,45 @@ def start_mission(
     return t0_ns
 
 
+def takeoff_budget_s(altitude_m: float, margin_s: float = 2.0) -> float:
+    """Sim seconds from a start command to "ready" at altitude_m, with a margin: the agent's
+    setpoint stream before OFFBOARD, the climb at the P loop's speed limit, then its exponential
+    tail into the ready tolerance (the agent's OFFBOARD_STREAM_S = 1 s and READY_ALTITUDE_TOL_M
+    = 0.25 m; an executable does not import another, so they are restated here)."""
+    from swarm.formation.control import ALTITUDE_GAIN_PER_S, MAX_CLIMB_M_S
+
+    stream_s, ready_tol_m = 1.0, 0.25
+
+    knee_m = MAX_CLIMB_M_S / ALTITUDE_GAIN_PER_S  # below this error the P loop is not saturated
+    tol_m = ready_tol_m / 2
+    if altitude_m > knee_m:
+        climb_s = (altitude_m - knee_m) / MAX_CLIMB_M_S + math.log(knee_m / tol_m) / ALTITUDE_GAIN_PER_S
+    else:
+        climb_s = math.log(max(altitude_m, tol_m) / tol_m) / ALTITUDE_GAIN_PER_S
+    return stream_s + climb_s + margin_s
+
+
+def schedule_lockstep(station: GroundStation, mission: Mission, *, out: _Out | None = None) -> int:
+    """Lockstep: the whole schedule before sim time moves. One start command with
+    t0 = now + the take-off budget, on the lockstep grid (the agents take off on it and start
+    at t0); the stop follows when the sim clock passes t0 + duration. Returns t0."""
+    ids = mission.agent_ids
+    rate_hz = float(mission.scenario.rate_hz) if mission.scenario is not None else 50.0
+    period_ns = int(round(NS_PER_S / rate_hz))
+    budget_s = takeoff_budget_s(float(mission.scenario.altitude_m) if mission.scenario is not None else 2.0)
+    now = station.clock.now_ns()
+    since = now - SIM_EPOCH_NS
+    grid_ns = SIM_EPOCH_NS + -(-since // period_ns) * period_ns  # the next grid instant
+    t0_ns = grid_ns + -(-int(budget_s * NS_PER_S) // period_ns) * period_ns
+    if out is not None:
+        out.say(
+            f"lockstep: sim t = {since / NS_PER_S:.3f} s; start with t0 = sim t"
+            f" {(t0_ns - SIM_EPOCH_NS) / NS_PER_S:.3f} s (take-off budget {budget_s:.2f} s)"
+        )
+    station.require_acked(_command(station, out, "start", ids, t0_ns=t0_ns))
+    return t0_ns
+
+
 def _wait_statuses(station: GroundStation, ids: tuple[int, ...], timeout_s: float) -> dict:
     """Latest status of each agent (waits up to timeout_s for agents not heard yet)."""
     deadline = time.monotonic() + timeout_s
@@ -283,6 +325,19 @@ def run(
         opts.fleet, opts.zenoh, timeout_s=opts.timeout_s, retries=opts.retries
     ) as station:
         restore = _install_signals(station.stop_event)
+        follower = None
+        if opts.lockstep:
+            from swarm.net.simclock import SimClockFollower
+
+            follower = SimClockFollower(station.session, opts.fleet, station.stop_event)
+            if not follower.wait_first(max(opts.wait_agents_s, 5.0)):
+                follower.close()
+                restore()
+                raise GroundError(
+                    f"--lockstep: no clock on {keys.sim_clock(opts.fleet)} within"
+                    f" {max(opts.wait_agents_s, 5.0):g} s: is the plant running with --lockstep?"
+                )
+            station.clock = follower.clock
         try:
             return _dispatch(station, opts, mission, io)
         except GroundError as exc:
@@ -291,6 +346,8 @@ def run(
             raise
         finally:
             restore()
+            if follower is not None:
+                follower.close()
 
 
 def _dispatch(station: GroundStation, opts: GroundOptions, mission: Mission | None, io: _Out) -> int:
@@ -404,7 +461,9 @@ def _run_mission(station: GroundStation, opts: GroundOptions, mission: Mission, 
     rejoiner = Rejoiner(
         station,
         mission.configs,
-        enabled=opts.rejoin,
+        # Lockstep: the rejoiner judges on wall receive times and would act off the sim
+        # timeline; the plant's barrier handles vehicles that leave and come back.
+        enabled=opts.rejoin and not opts.lockstep,
         ready_timeout_s=opts.ready_timeout_s,
         log=lambda text: io.say(f"event: {text}"),
     )
@@ -419,15 +478,19 @@ def _run_mission(station: GroundStation, opts: GroundOptions, mission: Mission, 
         report = upload_mission(station, mission, wait_agents_s=opts.wait_agents_s, out=io)
         rejoiner.note_uploaded(report)
         rejoiner.stage = "configured"
-        t0_ns = start_mission(
-            station,
-            ids,
-            ready_timeout_s=opts.ready_timeout_s,
-            start_delay_s=opts.start_delay_s,
-            out=io,
-            rejoiner=rejoiner,
-            on_takeoff=took_off,
-        )
+        if opts.lockstep:
+            t0_ns = schedule_lockstep(station, mission, out=io)
+            took_off()
+        else:
+            t0_ns = start_mission(
+                station,
+                ids,
+                ready_timeout_s=opts.ready_timeout_s,
+                start_delay_s=opts.start_delay_s,
+                out=io,
+                rejoiner=rejoiner,
+                on_takeoff=took_off,
+            )
         rejoiner.stage, rejoiner.t0_ns = "started", t0_ns
         rejoiner.log = lambda _text: None  # the monitor shows events from here on
         monitor = Monitor(

@@ -290,6 +290,7 @@ class GroundStation:
         else:
             expected = sorted(self.alive_agents())
         issued_ns = self.clock.now_ns()
+        issued_wall_ns = time.time_ns()  # acks are stamped on the wall clock (lockstep: clock is sim)
         cmd = FleetCommand(
             cmd_id=f"{kind}-{uuid.uuid4().hex[:12]}",
             kind=kind,  # type: ignore[arg-type]  # checked by the FleetCommand literal on encode
@@ -314,7 +315,7 @@ class GroundStation:
             if ack is None:
                 rows.append(CommandResult(aid, "no ack"))
                 continue
-            latency = (ack.stamp_ns - issued_ns) / 1e6 if ack.stamp_ns else None
+            latency = (ack.stamp_ns - issued_wall_ns) / 1e6 if ack.stamp_ns else None
             rows.append(
                 CommandResult(
                     aid, "acked" if ack.ok else "refused", ack.reason, latency, ack.stamp_ns

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import signal
 import sys
 
@@ -102,8 +103,50 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-bundle", action="store_true", help="one MAVLink packet per UDP datagram")
     p.add_argument("--no-zenoh", action="store_true", help="no truth publication, no fleet commands")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    ls = p.add_argument_group("lockstep simulated time (sitl_plant.lockstep)")
+    ls.add_argument("--lockstep", action="store_true", help="own simulated time: step only when every vehicle sent its setpoint")
+    ls.add_argument("--speed", type=speed_arg, default=None, metavar="X|max",
+                    help="lockstep pacing: X times wall time when it can keep up; max (default): no pacing")
+    ls.add_argument("--lockstep-timeout", type=float, default=10.0, metavar="S",
+                    help="wall seconds a vehicle may keep the barrier waiting before it is dropped (default 10)")
+    ls.add_argument("--lockstep-period-ms", type=int, default=None, metavar="MS",
+                    help="the control period one step advances (default: the scenario's agents.rate_hz, else 20)")
     add_zenoh_args(p)
     return p
+
+
+def speed_arg(text: str) -> float | None:
+    """--speed X|max: a positive factor, or None for max."""
+    if text.strip().lower() == "max":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--speed {text!r}: expected a number > 0 or max") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"--speed {text!r}: expected a number > 0 or max")
+    return value
+
+
+def lockstep_period_ms(rate_hz: float) -> int:
+    """The lockstep period of a control rate; refuses a rate whose period is not a whole ms."""
+    period_ms = 1000.0 / rate_hz
+    if abs(period_ms - round(period_ms)) > 1e-9 or round(period_ms) < 1:
+        raise SwarmError(
+            f"rate {rate_hz:g} Hz: its period {period_ms:g} ms is not a whole number of ms,"
+            " which lockstep needs (time_boot_ms carries the tick)"
+        )
+    return int(round(period_ms))
+
+
+def _period_ms(args: argparse.Namespace) -> int:
+    if args.lockstep_period_ms is not None:
+        return args.lockstep_period_ms
+    if args.scenario is not None and args.lockstep:
+        from swarm.formation.scenario import load_scenario
+
+        return lockstep_period_ms(load_scenario(args.scenario).rate_hz)
+    return 20
 
 
 def options_from_args(args: argparse.Namespace) -> PlantOptions:
@@ -139,6 +182,10 @@ def options_from_args(args: argparse.Namespace) -> PlantOptions:
         zenoh=None if args.no_zenoh else ZenohOptions.from_args(args),
         status_interval_s=args.status_interval_s,
         bundle=not args.no_bundle,
+        lockstep=args.lockstep,
+        speed=args.speed,
+        lockstep_timeout_s=args.lockstep_timeout,
+        lockstep_period_ms=_period_ms(args),
     )
 
 

@@ -7,6 +7,7 @@ from collections.abc import Callable
 from typing import Any
 
 from sitl_plant.fleet import CommandIn
+from sitl_plant.lockstep import TICK_MASK
 from swarm.mavlink import codec, px4
 from swarm.mavlink.conventions import CMD_DO_SET_MODE
 
@@ -30,6 +31,7 @@ class DispatchMixin:
     fleet: Any
     counters: Any
     refusals: dict[str, int]
+    _lockstep: Any  # sitl_plant.lockstep.LockstepLoop in lockstep, else None
     _packers: list[codec.Packer]
     # RadioMixin's senders
     _send_to: Callable[[int, list[bytes], tuple[str, int]], None]
@@ -41,6 +43,12 @@ class DispatchMixin:
         sysid = i + 1
         if msgid == 84:
             f = _SPEC_SETPOINT.unpack(fr.payload)
+            lockstep = self._lockstep
+            if lockstep is not None:  # sitl_plant.lockstep: the setpoint delivers its tick
+                lockstep.on_setpoint(i, f["time_boot_ms"])
+                if f["type_mask"] == TICK_MASK:
+                    self.counters.bump("lockstep_ticks")
+                    return
             why = fleet.handle_setpoint(i, f, now)
             if not why:
                 self.counters.bump("setpoints_accepted")

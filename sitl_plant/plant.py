@@ -39,8 +39,9 @@ import numpy as np
 from sitl_plant.dispatch import DispatchMixin
 from sitl_plant.fleet import Fleet, FleetParams, Mode
 from sitl_plant.initial import grid_positions, initial_conditions
+from sitl_plant.lockstep import LockstepLoop
 from sitl_plant.radio import SO_TIMESTAMPNS, RadioMixin
-from swarm.clock import NS_PER_S, Clock, WallClock
+from swarm.clock import NS_PER_S, SIM_EPOCH_NS, Clock, ManualClock, WallClock
 from swarm.errors import VehicleError
 from swarm.geo import Geodetic
 from swarm.mavlink import codec, signing
@@ -90,6 +91,11 @@ class PlantOptions:
     # "px4" or "ardupilot" for every vehicle, or one per vehicle (a mixed fleet).
     autopilot: tuple[str, ...] = ("px4",)
     guided_timeout_s: float = 3.0  # ArduPilot vehicles' GUID_TIMEOUT
+    # Lockstep simulated time (sitl_plant.lockstep): the plant owns sim time.
+    lockstep: bool = False
+    speed: float | None = None  # lockstep pacing: X times wall time; None = as fast as possible
+    lockstep_timeout_s: float = 10.0  # wall seconds a vehicle may keep the barrier waiting
+    lockstep_period_ms: int = 20  # one control period: the agents' rate must match
 
     def autopilots(self) -> tuple[str, ...]:
         """The personality of each vehicle 1..n."""
@@ -113,6 +119,10 @@ class PlantOptions:
                 bad(name, v, "must be a finite number >= 0")
         if self.offboard_loss_s <= 0:
             bad("offboard_loss_s", self.offboard_loss_s, "must be > 0")
+        if self.speed is not None and not (math.isfinite(self.speed) and self.speed > 0):
+            bad("speed", self.speed, "must be > 0 (or max)")
+        if not (math.isfinite(self.lockstep_timeout_s) and self.lockstep_timeout_s > 0):
+            bad("lockstep_timeout", self.lockstep_timeout_s, "must be > 0")
         if not (math.isfinite(self.guided_timeout_s) and self.guided_timeout_s > 0):
             bad("guid_timeout_s", self.guided_timeout_s, "must be > 0")
         names = ",".join(self.autopilot)
@@ -151,7 +161,10 @@ class Plant(DispatchMixin, RadioMixin):
     def __init__(self, cfg: PlantOptions, clock: Clock | None = None) -> None:
         cfg.validate()
         self.cfg = cfg
-        self.clock = clock or WallClock()
+        if clock is None:
+            # Lockstep: sim time, moved only by the barrier loop (sitl_plant.lockstep).
+            clock = ManualClock(SIM_EPOCH_NS) if cfg.lockstep else WallClock()
+        self.clock = clock
         self.n = cfg.vehicles
         self.counters = _Counters()
         self.rx_errors: dict[str, int] = {}
@@ -191,6 +204,7 @@ class Plant(DispatchMixin, RadioMixin):
         self._packers = [codec.Packer(i, 1, self._signing[i - 1]) for i in ids]
         self._agent_addr = [(self._resolve(i), cfg.agent_port_base + i - 1) for i in ids]
         self._gcs_addr = (self._resolve(0), cfg.gcs_port) if cfg.gcs_port else None
+        self._lockstep: LockstepLoop | None = LockstepLoop(self) if cfg.lockstep else None
 
     # --- lifecycle -----------------------------------------------------------------------
     def open(self) -> Plant:
@@ -278,6 +292,9 @@ class Plant(DispatchMixin, RadioMixin):
     # --- the loop ------------------------------------------------------------------------
     def run(self, duration_s: float | None = None) -> None:
         """Simulate until stop() (or for duration_s)."""
+        if self._lockstep is not None:
+            self._lockstep.run(duration_s)
+            return
         if self._sel is None:
             raise VehicleError("Plant.run() before open()")
         clock = self.clock
@@ -464,6 +481,7 @@ class Plant(DispatchMixin, RadioMixin):
             "autopilot": dict(fleet.counters),
             "zenoh_drops": self._drops.counts if self._drops is not None else {},
             "t0_ns": self._t0_ns,
+            **({"lockstep": self._lockstep.status()} if self._lockstep is not None else {}),
         }
 
     def log_status(self) -> None:

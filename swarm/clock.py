@@ -10,7 +10,7 @@ import threading
 import time
 from typing import Protocol
 
-__all__ = ["Clock", "WallClock", "ManualClock", "NS_PER_S"]
+__all__ = ["Clock", "WallClock", "ManualClock", "LockstepClock", "NS_PER_S", "SIM_EPOCH_NS", "sim_time_ns"]
 
 NS_PER_S = 1_000_000_000
 
@@ -57,3 +57,67 @@ class ManualClock:
     def sleep_until_ns(self, deadline_ns: int) -> None:
         with self._lock:
             self._now = max(self._now, deadline_ns)
+
+
+# --- lockstep simulated time ----------------------------------------------------------------
+
+# Simulated time starts here (2026-01-01T00:00:00Z): sim stamps look like wall stamps, so
+# everything that compares or prints stamps keeps working. The lockstep plant owns sim time and
+# reports it as time_boot_ms since this epoch (MAVLink) and on the fleet's clock key (Zenoh).
+SIM_EPOCH_NS = 1_767_225_600 * NS_PER_S
+
+
+def sim_time_ns(time_boot_ms: int) -> int:
+    """The sim instant of a lockstep plant's time_boot_ms."""
+    return SIM_EPOCH_NS + int(time_boot_ms) * 1_000_000
+
+
+class LockstepClock:
+    """Simulated time as its owner (the plant) last reported it.
+
+    now_ns() is the latest reported instant (SIM_EPOCH_NS before any report); advance_to() is
+    called by whatever hears the plant (telemetry, the clock key) and never moves time back;
+    sleep_until_ns() blocks until the reported time reaches the deadline, or until the stop
+    event is set (it then returns early: callers check their stop event).
+    """
+
+    def __init__(self, stop: threading.Event | None = None) -> None:
+        self._now = SIM_EPOCH_NS
+        self._cond = threading.Condition()
+        self._stop = stop
+        self.reports = 0
+
+    def now_ns(self) -> int:
+        return self._now
+
+    def advance_to(self, t_ns: int) -> None:
+        with self._cond:
+            self.reports += 1
+            if t_ns > self._now:
+                self._now = t_ns
+                self._cond.notify_all()
+
+    def wake(self) -> None:
+        """Wake every sleeper (after setting the stop event)."""
+        with self._cond:
+            self._cond.notify_all()
+
+    def sleep_until_ns(self, deadline_ns: int) -> None:
+        stop = self._stop
+        with self._cond:
+            while self._now < deadline_ns:
+                if stop is not None and stop.is_set():
+                    return
+                self._cond.wait(0.05)
+
+    def wait_until_ns(self, deadline_ns: int, timeout_s: float) -> bool:
+        """Like sleep_until_ns with a wall-clock timeout; True if sim time reached the deadline."""
+        end = time.monotonic() + timeout_s
+        stop = self._stop
+        with self._cond:
+            while self._now < deadline_ns:
+                left = end - time.monotonic()
+                if left <= 0 or (stop is not None and stop.is_set()):
+                    return False
+                self._cond.wait(min(left, 0.05))
+            return True

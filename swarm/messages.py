@@ -38,6 +38,7 @@ __all__ = [
     "DesignRecord",
     "TruthVehicle",
     "TruthFrame",
+    "ClockSample",
     "MESSAGE_TYPES",
     "LIFECYCLE_STATES",
     "encode",
@@ -322,6 +323,24 @@ class TruthFrame(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     v: int = SCHEMA_VERSION
 
 
+class ClockSample(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """A lockstep plant's simulated time (swarm/<fleet>/clock), for processes without MAVLink.
+
+    stamp_ns: the sim instant (ns from the Unix epoch; sim time starts at swarm.clock.SIM_EPOCH_NS);
+    step: control periods since the epoch; period_ns: the lockstep period; speed: the pacing
+    (None = as fast as possible); members: vehicle ids in the barrier; dropped: ids dropped after
+    the wall-clock timeout and not back.
+    """
+
+    stamp_ns: StampNs
+    step: int
+    period_ns: int
+    speed: float | None = None
+    members: list[int] = []
+    dropped: list[int] = []
+    v: int = SCHEMA_VERSION
+
+
 MESSAGE_TYPES: dict[str, type] = {
     "AgentState": AgentState,
     "ControlReport": ControlReport,
@@ -332,6 +351,7 @@ MESSAGE_TYPES: dict[str, type] = {
     "CommandAck": CommandAck,
     "DesignRecord": DesignRecord,
     "TruthFrame": TruthFrame,
+    "ClockSample": ClockSample,
 }
 
 _encoder = msgspec.json.Encoder()

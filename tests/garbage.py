@@ -30,6 +30,7 @@ from swarm.messages import (
     AgentConfig,
     AgentState,
     AgentStatus,
+    ClockSample,
     CommandAck,
     ConfigAck,
     ConfigEdge,
@@ -97,6 +98,7 @@ def example_messages(fleet: str = "f", agent_id: int = 1) -> dict[type, Any]:
         ),
         TruthFrame: TruthFrame(stamp_ns=1, t=None, vehicles=[
             TruthVehicle(id=1, position=[0.0, 0.0, -10.0], velocity=[0.0, 0.0, 0.0], yaw=0.0)]),
+        ClockSample: ClockSample(stamp_ns=1, step=0, period_ns=20_000_000, members=[1]),
     }
 
 

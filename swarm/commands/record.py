@@ -41,6 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
         default="callback",
         help="a Python callback that only enqueues (default), or Zenoh's FIFO + a receive thread",
     )
+    parser.add_argument(
+        "--lockstep", action="store_true",
+        help="the plant runs lockstep sim time: log_time = sim time, publish_time = wall receive time",
+    )
     add_zenoh_args(parser)
     return parser
 
@@ -70,6 +74,7 @@ def main(argv: list[str]) -> int:
             viz_rate_hz=args.viz_rate,
             chunk_flush_s=args.chunk_flush,
             handler=args.handler,
+            lockstep=args.lockstep,
         )
         path = recorder.start()
         print(f"recording {keys.fleet_all(args.fleet)} -> {path}", flush=True)

@@ -62,6 +62,8 @@ class RunPlan:
     autopilots: tuple[str, ...] = ()  # scenario [agents] autopilot, per agent (empty: PX4)
     view_port: int | None = None  # --view: a `swarm view` child serves Foxglove on this port
     gcs_port: int = 0  # --gcs-port: the plant's ground-station port (QGroundControl), 0: off
+    lockstep: bool = False  # --lockstep: the plant owns sim time (sitl_plant.lockstep)
+    speed: str = "max"  # --speed X|max with --lockstep
 
 
 def _py(module: str) -> list[str]:
@@ -98,6 +100,7 @@ def plan_commands(plan: RunPlan) -> list[Child]:
             _py("swarm")
             + ["record", "--fleet", plan.fleet, "--out", str(plan.out / "run.mcap")]
             + ["--scenario", str(plan.scenario)]
+            + (["--lockstep"] if plan.lockstep else [])
             + zargs("recorder"),
         )
     )
@@ -118,6 +121,7 @@ def plan_commands(plan: RunPlan) -> list[Child]:
             + ["--scenario", str(plan.scenario)]
             + (["--autopilot", ",".join(plan.autopilots)] if plan.autopilots else [])
             + ["--gcs-port", str(plan.gcs_port)]
+            + (["--lockstep", "--speed", plan.speed] if plan.lockstep else [])
             + ports
             + key_args(None)
             + zargs("plant"),
@@ -130,6 +134,7 @@ def plan_commands(plan: RunPlan) -> list[Child]:
                 _py("agent_proc")
                 + ["--fleet", plan.fleet, "--id", str(agent_id)]
                 + (["--autopilot", plan.autopilots[agent_id - 1]] if plan.autopilots else [])
+                + (["--lockstep"] if plan.lockstep else [])
                 + ports
                 + key_args(agent_id)
                 + zargs(f"agent{agent_id}"),
@@ -141,6 +146,7 @@ def plan_commands(plan: RunPlan) -> list[Child]:
             _py("ground_station")
             + ["run", str(plan.scenario), "--fleet", plan.fleet]
             + ["--duration", f"{plan.duration_s:g}"]
+            + (["--lockstep"] if plan.lockstep else [])
             + zargs("ground"),
         )
     )
@@ -223,7 +229,12 @@ class _Run:
             self._wait_alive(session, "agent", {str(i) for i in self.plan.agents}, 60)
             self._start(by_name["ground"])
             ground = by_name["ground"]
-            deadline = time.monotonic() + self.plan.duration_s + 120
+            if self.plan.lockstep:
+                # Sim time may run slower than wall time (a loaded machine, many agents); the
+                # plant drops a hung agent, so this is only a net under the net.
+                deadline = time.monotonic() + (self.plan.duration_s + 60) * 20
+            else:
+                deadline = time.monotonic() + self.plan.duration_s + 120
             with Progress(session, self.plan.fleet, self.plan.duration_s) as progress:
                 while ground.alive():
                     if self.stop_requested.is_set():
@@ -330,6 +341,14 @@ def _parser(prog: str, demo: bool) -> argparse.ArgumentParser:
         "--gcs-port", type=int, default=0,
         help="UDP port the plant also sends every vehicle to, for QGroundControl (14550); 0: off",
     )
+    parser.add_argument(
+        "--lockstep", action="store_true",
+        help="lockstep simulated time: the plant steps only when every agent sent its tick (deterministic)",
+    )
+    parser.add_argument(
+        "--speed", default="max", metavar="X|max",
+        help="with --lockstep: pace sim time to X times wall time when it can; max (default): no pacing",
+    )
     parser.add_argument("--router", action="store_true", help="run through `swarm router` (clients)")
     parser.add_argument("--router-port", type=int, default=7447)
     parser.add_argument(
@@ -412,6 +431,8 @@ def run(args: argparse.Namespace, scenario_path: Path) -> int:
         autopilots=tuple(scenario.autopilots),
         view_port=args.view,
         gcs_port=args.gcs_port,
+        lockstep=args.lockstep,
+        speed=_speed(args, float(scenario.rate_hz)),
     )
     runner = _Run(plan)
 
@@ -460,6 +481,28 @@ def run(args: argparse.Namespace, scenario_path: Path) -> int:
         return 1
     print(f"swarm run: converged; run directory {out}")
     return 0
+
+
+def _speed(args: argparse.Namespace, rate_hz: float) -> str:
+    """--speed, checked here so a bad value fails before any child starts."""
+    if not args.lockstep:
+        if args.speed != "max":
+            raise SwarmError(f"--speed {args.speed}: only with --lockstep (real time runs at wall speed)")
+        return args.speed
+    period_ms = 1000.0 / rate_hz
+    if abs(period_ms - round(period_ms)) > 1e-9:
+        raise SwarmError(
+            f"--lockstep: agents.rate_hz = {rate_hz:g} has a period of {period_ms:g} ms; lockstep"
+            " needs a whole number of ms (time_boot_ms carries the tick)"
+        )
+    if args.speed != "max":
+        try:
+            ok = float(args.speed) > 0
+        except ValueError:
+            ok = False
+        if not ok:
+            raise SwarmError(f"--speed {args.speed!r}: expected a number > 0 or max")
+    return args.speed
 
 
 def scenario_agent_count(scenario) -> int:

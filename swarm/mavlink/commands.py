@@ -22,7 +22,9 @@ from swarm.mavlink.conventions import (
     CMD_NAV_LAND,
     CMD_NAV_TAKEOFF,
     CMD_REQUEST_MESSAGE,
+    LOCKSTEP_TICK_MASK,
     MAV_FRAME_BODY_NED,
+    MAV_FRAME_LOCAL_NED,
     MAV_RESULT,
     VELOCITY_YAW_RATE_MASK,
     command_name,
@@ -141,6 +143,23 @@ class VehicleCommands:
                 conn.mav, system, component, (vx, vy, vz),
                 frame=frame, type_mask=autopilot.setpoint_mask, time_boot_ms=boot_ms,
             )
+            self.setpoints_sent += 1
+
+    setpoints_sent = 0  # SET_POSITION_TARGET_LOCAL_NED sent (velocity setpoints and ticks)
+
+    def send_tick(self, time_boot_ms: int) -> None:
+        """A lockstep plant's bare tick: a setpoint that ignores every field (TICK_MASK of
+        sitl_plant.lockstep), stamped with the sim instant it closes; nothing is applied."""
+        system, component = self._target()
+        conn = self._conn
+        if conn is None:
+            return
+        with self._send_lock:
+            send_velocity_target(
+                conn.mav, system, component, (0.0, 0.0, 0.0),
+                frame=MAV_FRAME_LOCAL_NED, type_mask=LOCKSTEP_TICK_MASK, time_boot_ms=int(time_boot_ms),
+            )
+            self.setpoints_sent += 1
 
     def command_long(
         self,

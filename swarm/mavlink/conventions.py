@@ -17,6 +17,7 @@ __all__ = [
     "DEFAULT_AGENT_PORT_BASE",
     "DEFAULT_PLANT_PORT_BASE",
     "DEFAULT_GCS_PORT",
+    "LOCKSTEP_TICK_MASK",
     "default_connection",
     "default_out",
     "parse_out",
@@ -149,6 +150,10 @@ VELOCITY_SETPOINT_MASKS = frozenset(
     for force in (0, FORCE_SETPOINT)
     for yaw in (0, IGNORE_YAW, IGNORE_YAW_RATE, IGNORE_YAW | IGNORE_YAW_RATE)
 )
+
+# A lockstep plant's bare tick (sitl_plant.lockstep): every field ignored, so nothing is applied;
+# its time_boot_ms says which sim instant the sender is done with.
+LOCKSTEP_TICK_MASK = IGNORE_POSITION | 0x38 | IGNORE_ACCELERATION | IGNORE_YAW | IGNORE_YAW_RATE  # 3583
 
 MAV_RESULT = {
     "ACCEPTED": 0,

@@ -132,11 +132,16 @@ class VehicleLink(VehicleCommands):
         stamp_from_boot_time: bool = True,
         heartbeat_period_s: float = 1.0,
         autopilot: str = "auto",
+        sim_epoch_ns: int | None = None,
     ) -> None:
         """system_id: the vehicle's MAV_SYS_ID if known (others are ignored); None = the first heard.
 
         autopilot: "px4" | "ardupilot" | "auto" (recognised from the vehicle's HEARTBEAT); a
         vehicle whose HEARTBEAT announces another autopilot than the one named is an error.
+
+        sim_epoch_ns: a lockstep plant (sitl_plant.lockstep): its time_boot_ms is simulated time
+        since this epoch, so states are stamped sim_epoch_ns + time_boot_ms exactly (no
+        BootClockMap); receive times and heartbeat ages stay on `clock`.
         """
         self.connection = connection
         self.autopilot_choice = autopilot
@@ -149,6 +154,7 @@ class VehicleLink(VehicleCommands):
         self.source_component = source_component
         self.clock = clock or WallClock()
         self.stamp_from_boot_time = stamp_from_boot_time
+        self.sim_epoch_ns = sim_epoch_ns
         self.heartbeat_period_s = heartbeat_period_s
         self.stats = LinkStats()
         self._conn: Any = None
@@ -397,6 +403,8 @@ class VehicleLink(VehicleCommands):
             self._cond.notify_all()
 
     def _stamp(self, time_boot_ms: int, recv_ns: int) -> int:
+        if self.sim_epoch_ns is not None:
+            return self.sim_epoch_ns + int(time_boot_ms) * 1_000_000
         if not self.stamp_from_boot_time:
             return recv_ns
         return self._boot_map.stamp_ns(time_boot_ms, recv_ns)

@@ -24,6 +24,7 @@ __all__ = [
     "validate_fleet",
     "fleet_root",
     "fleet_all",
+    "sim_clock",
     "agent_state",
     "agent_control",
     "agent_status",
@@ -123,6 +124,11 @@ def ground_design(fleet: str) -> str:
 
 def plant_truth(fleet: str) -> str:
     return f"{fleet_root(fleet)}/plant/truth"
+
+
+def sim_clock(fleet: str) -> str:
+    """A lockstep plant's simulated time (messages.ClockSample)."""
+    return f"{fleet_root(fleet)}/clock"
 
 
 def ground_all(fleet: str) -> str:

@@ -42,6 +42,7 @@ from swarm.messages import (
     AgentConfig,
     AgentState,
     AgentStatus,
+    ClockSample,
     CommandAck,
     ControlReport,
     DesignRecord,
@@ -103,6 +104,7 @@ _FLEET_TYPES: dict[str, type] = {
     keys.fleet_cmd(_F).removeprefix(_FLEET_PREFIX): FleetCommand,
     keys.ground_design(_F).removeprefix(_FLEET_PREFIX): DesignRecord,
     keys.plant_truth(_F).removeprefix(_FLEET_PREFIX): TruthFrame,
+    keys.sim_clock(_F).removeprefix(_FLEET_PREFIX): ClockSample,
 }
 _FOXGLOVE_SCHEMAS: dict[str, str] = {
     keys.viz_scene(_F).removeprefix(_FLEET_PREFIX): "foxglove.SceneUpdate",

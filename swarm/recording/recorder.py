@@ -5,6 +5,12 @@ never blocks, so the session is never stalled and nothing is dropped here); one 
 does the rest:
 - log_time = receive time, publish_time = the message's own stamp (`stamp_ns`, or `issued_ns`
   for commands; the receive time when it has neither), read with a partial msgspec decode;
+- lockstep (`lockstep=True`, `swarm record --lockstep`: the plant owns simulated time) swaps
+  the clocks: log_time = simulated time, i.e. the message's own stamp where it has one in sim
+  time, else the latest ClockSample of swarm/<fleet>/clock (a stamp outside
+  [SIM_EPOCH_NS, latest sample + 1 s], e.g. a wall-stamped design record, counts as none), and
+  publish_time = the wall receive time. Readers that order by log_time (report, plot, replay)
+  then see the run on the sim timeline, and the wall time of every sample is still there;
 - missing sequence numbers are counted per topic (the `seq` field of states and control
   reports): printed in the summary at exit and stored as metadata "recorder_summary";
 - a DesignRecord becomes metadata "design" too (RunWriter does that), and is kept to draw the
@@ -37,8 +43,9 @@ from typing import Any
 import msgspec
 import zenoh
 
+from swarm.clock import NS_PER_S, SIM_EPOCH_NS
 from swarm.errors import RecordingError, WireError
-from swarm.messages import DesignRecord, TruthFrame, decode
+from swarm.messages import ClockSample, DesignRecord, TruthFrame, decode
 from swarm.net import keys
 from swarm.net.transport import declare_alive
 from swarm.recording.foxglove import VizBuilder
@@ -154,6 +161,7 @@ class Recorder:
         ident: str | None = None,
         handler: str = "callback",
         fifo_capacity: int = 100_000,
+        lockstep: bool = False,
     ) -> None:
         if handler not in ("fifo", "callback"):
             raise RecordingError(f"handler {handler!r}: use 'fifo' or 'callback'")
@@ -181,6 +189,8 @@ class Recorder:
         self._viz_skipped = 0
         self.error = ""
         self.failed = threading.Event()
+        self.lockstep = lockstep
+        self._sim_ns = SIM_EPOCH_NS  # lockstep: the latest ClockSample
 
     # -- lifecycle ---------------------------------------------------------------------------
 
@@ -334,13 +344,21 @@ class Recorder:
         if stamp is not None and not 0 <= stamp <= _MAX_STAMP_NS:
             stamp = None  # MCAP times are uint64: a negative or huge stamp is unusable
             bad = True
-        writer.write(key, payload, recv_ns, stamp if stamp is not None else recv_ns)
-        if head.seq is not None:
-            self._gaps.see(key, head.seq)
         try:
             kind_type = self._kinds[key]
         except KeyError:
             kind_type = self._kinds[key] = message_type_for_key(key)
+        if self.lockstep:
+            if kind_type is ClockSample and stamp is not None and stamp > self._sim_ns:
+                self._sim_ns = stamp
+            in_sim = stamp is not None and SIM_EPOCH_NS <= stamp <= self._sim_ns + NS_PER_S
+            log_ns = stamp if in_sim else self._sim_ns
+            writer.write(key, payload, log_ns, recv_ns)
+            recv_ns = log_ns  # the Foxglove extras live on the sim timeline too
+        else:
+            writer.write(key, payload, recv_ns, stamp if stamp is not None else recv_ns)
+        if head.seq is not None:
+            self._gaps.see(key, head.seq)
         if kind_type is DesignRecord:
             try:
                 self._viz.set_design(decode(payload, DesignRecord))
