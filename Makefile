@@ -5,7 +5,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: venv demo test test-fast acceptance bench lint clean
+.PHONY: venv demo test test-fast acceptance bench lint clean compose-test
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +32,11 @@ test-fast: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/swarm bench quick
+
+# docker-compose.yml for real under podman (installs podman when missing, builds the images,
+# flies the paper square in containers, always `down`): exit 0 only when the fleet converged.
+compose-test: $(STAMP)
+	$(BIN)/python scripts/compose_test.py
 
 lint: $(STAMP)
 	$(BIN)/python -m ruff check .

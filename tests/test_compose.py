@@ -1,28 +1,52 @@
-"""docker-compose.yml, statically: there is no Docker engine here, so every service command is
-checked against the project's own argument parsers, and the topology against the design."""
+"""docker-compose.yml: statically (every service command against the project's own argument
+parsers, the topology against the design) and for real under podman (scripts/compose_test.py,
+the script of `make compose-test`, with docker-compose.local-router.yml standing in for the
+eclipse/zenoh image this machine cannot pull)."""
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import os
+import shlex
+import shutil
+import subprocess
+import sys
 import tomllib
 from pathlib import Path
 
+import msgspec
 import pytest
 import yaml
-from support import REPO
 
 from agent_proc.__main__ import build_parser as agent_parser
 from ground_station.__main__ import build_parser as ground_parser
 from sitl_plant.__main__ import build_parser as plant_parser
-from swarm.commands.record import build_parser as recorder_parser
-from swarm.commands.router import build_parser as router_parser
 from swarm.formation.scenario import load_scenario
+from swarm.messages import AgentStatus, ControlReport, TruthFrame
+from swarm.recording.mcap_io import ReadState, iter_messages
 
+# The argparse front-ends are moving into swarm/commands/: either place will do.
+try:
+    from swarm.commands.router import build_parser as router_parser
+except ImportError:
+    from swarm.net.transport import router_parser
+try:
+    from swarm.commands.record import build_parser as recorder_parser
+except ImportError:
+    from swarm.recording.recorder import build_parser as recorder_parser
+
+REPO = Path(__file__).resolve().parent.parent
+SCRIPT = REPO / "scripts" / "compose_test.py"
 COMPOSE = yaml.safe_load((REPO / "docker-compose.yml").read_text())
 SERVICES = COMPOSE["services"]
+OVERRIDE = yaml.safe_load((REPO / "docker-compose.local-router.yml").read_text())
 
 
-def _parser_for(command: list[str]) -> tuple[argparse.ArgumentParser, list[str]]:
+def _parser_for(command: list[str] | str) -> tuple[argparse.ArgumentParser, list[str]]:
+    if isinstance(command, str):
+        command = shlex.split(command)
     assert command[:2] == ["python", "-m"], command
     module, rest = command[2], command[3:]
     if module == "swarm":
@@ -102,3 +126,130 @@ def test_dockerfile_installs_the_project_and_copies_every_package():
     for package in pyproject["tool"]["setuptools"]["packages"]["find"]["include"]:
         assert f"COPY {package.rstrip('*')} " in text
     assert "pip install" in text and "COPY scenarios" in text
+
+
+def test_the_override_puts_swarm_router_in_the_router_service_only():
+    assert set(OVERRIDE["services"]) == {"router"}
+    router = OVERRIDE["services"]["router"]
+    assert router["image"] == COMPOSE["x-swarm"]["image"]
+    parser, argv = _parser_for(router["command"])
+    args = _strict(parser).parse_args(argv)
+    assert args.listen == ["tcp/0.0.0.0:7447"] and args.no_scouting
+    # Strings on both sides: podman-compose 1.0.3 appends an override's list to the base list.
+    assert isinstance(SERVICES["router"]["command"], str) and isinstance(router["command"], str)
+    assert "stand-in" in (REPO / "docker-compose.local-router.yml").read_text()
+
+
+def test_swarm_services_wait_for_the_router_through_the_entry_point():
+    for name in SWARM_SERVICES:
+        assert SERVICES[name]["environment"]["SWARM_WAIT_FOR"] == "router:7447", name
+    assert 'ENTRYPOINT ["python", "/usr/local/bin/swarm-entrypoint"]' in (REPO / "Dockerfile").read_text()
+
+
+@pytest.mark.skipif(shutil.which("docker-compose") is None, reason="Debian's docker-compose not installed")
+def test_docker_compose_config_accepts_the_file():
+    proc = subprocess.run(["docker-compose", "-f", "docker-compose.yml", "config", "-q"], cwd=REPO,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+
+
+# --- for real, under podman ----------------------------------------------------------------------
+
+NS = 1_000_000_000
+STILL_M_S = 0.05  # as tests/test_faults.py: horizontal speed under which a vehicle holds
+
+
+def _can_run_containers() -> str:
+    if shutil.which("podman") and shutil.which("podman-compose"):
+        return ""
+    if os.geteuid() != 0 or shutil.which("apt-get") is None:
+        return "podman/podman-compose missing and no root apt-get to install them"
+    return ""
+
+
+needs_podman = pytest.mark.skipif(bool(_can_run_containers()), reason=_can_run_containers() or "-")
+
+
+def _compose_test(out: Path, *extra: str) -> tuple[int, str]:
+    proc = subprocess.run([sys.executable, str(SCRIPT), "--out", str(out), *extra], cwd=REPO,
+                          capture_output=True, text=True, timeout=1500)
+    log = proc.stdout + proc.stderr
+    print("\n".join(line for line in log.splitlines() if line.startswith("[compose-test")))
+    return proc.returncode, log
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+@needs_podman
+def test_the_paper_square_flies_in_containers_and_down_leaves_nothing(tmp_path):
+    code, log = _compose_test(tmp_path)
+    notes = json.loads((tmp_path / "compose.json").read_text())
+    assert code == 0, log[-4000:]
+    assert notes["converged"] and notes["ground_exit"] == 0
+    # Every process stopped on SIGTERM (137 would be a SIGKILL after the 10 s timeout).
+    assert set(notes["exit_codes"].values()) == {"0"}, notes["exit_codes"]
+    assert notes["down_s"] < 10
+    assert "left behind: 0 containers, networks none" in log
+
+
+def _decode(path: Path) -> tuple[ReadState, list[ControlReport], list[AgentStatus], list[TruthFrame]]:
+    state = ReadState()
+    controls, statuses, truth = [], [], []
+    for topic, _log_ns, _pub_ns, data in iter_messages(path, state=state):
+        if topic.endswith("/control"):
+            controls.append(msgspec.json.decode(data, type=ControlReport))
+        elif topic.endswith("/status"):
+            statuses.append(msgspec.json.decode(data, type=AgentStatus))
+        elif topic.endswith("/plant/truth"):
+            truth.append(msgspec.json.decode(data, type=TruthFrame))
+    return state, controls, statuses, sorted(truth, key=lambda f: f.stamp_ns)
+
+
+def _speed(frame: TruthFrame, vehicle: int) -> float:
+    v = next(v for v in frame.vehicles if v.id == vehicle)
+    return math.hypot(v.velocity[0], v.velocity[1])
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+@needs_podman
+def test_podman_kill_of_an_agent_makes_its_neighbours_hold_and_run_mcap_survives(tmp_path):
+    """As tests/test_faults.py's SIGKILL of agent 2, with `podman kill` of its container."""
+    victim = 2
+    code, log = _compose_test(tmp_path, "--kill-agent", str(victim), "--kill-at-s", "10", "--hold-s", "3")
+    assert code == 0, log[-4000:]
+    notes = json.loads((tmp_path / "compose.json").read_text())
+    kill_ns = notes["kill_ns"]
+    # The recorder's volume held a complete, readable file (the recorder finished it on SIGTERM).
+    state, controls, statuses, truth = _decode(tmp_path / "run.mcap")
+    assert state.complete and not state.truncated, state
+    scenario = load_scenario(REPO / "scenarios" / "paper_square.toml")
+    edges = [tuple(e) for e in tomllib.loads((REPO / "scenarios" / "paper_square.toml").read_text())["formation"]["edges"]]
+    neighbours = sorted({a for e in edges for a in e if victim in e} - {victim})
+    others = sorted(set(range(1, scenario.n_agents + 1)) - {victim, *neighbours})
+    assert neighbours == [1, 3] and others == [4]
+    end_ns = truth[-1].stamp_ns
+    assert end_ns - kill_ns > 2 * NS, "the recording ended too soon after the kill"
+
+    # The dead agent says nothing more.
+    assert not [r for r in controls if r.agent_id == victim and r.stamp_ns > kill_ns + NS // 10]
+    for nb in neighbours:
+        mine = sorted((r for r in controls if r.agent_id == nb and r.stamp_ns >= kill_ns), key=lambda r: r.stamp_ns)
+        first = next((r for r in mine if r.holding and victim in r.stale_neighbours), None)
+        assert first is not None, f"agent {nb} never held for its dead neighbour {victim}"
+        print(f"agent {nb} held {(first.stamp_ns - kill_ns) / NS:.3f} s after the kill: {first.hold_reason}")
+        assert first.stamp_ns - kill_ns < NS // 2
+        assert f"neighbour {victim} not alive" in first.hold_reason
+        span = [r for r in mine if r.stamp_ns >= first.stamp_ns]
+        assert span and all(r.holding and victim in r.stale_neighbours for r in span)
+        assert all(r.command_body_m_s[:2] == [0.0, 0.0] for r in span)
+        held = [s for s in statuses if s.agent_id == nb and s.stamp_ns >= kill_ns]
+        assert any(s.state == "holding" and victim in s.stale_neighbours for s in held), held
+        assert max(_speed(f, nb) for f in truth if f.stamp_ns >= first.stamp_ns + NS // 10) < STILL_M_S
+    # The law is local: agent 4 does not neighbour the dead agent and never counts it stale.
+    assert all(victim not in r.stale_neighbours for r in controls if r.agent_id in others)
+    # The dead agent's vehicle stopped by itself (the plant's offboard-loss failsafe).
+    still = [f for f in truth if f.stamp_ns >= kill_ns + 8 * NS // 10]
+    assert still and max(_speed(f, victim) for f in still) < STILL_M_S
+    assert notes["exit_codes"][f"agent{victim}"] == "137"
+    assert "left behind: 0 containers, networks none" in log
