@@ -270,7 +270,7 @@ def test_run_with_rejoin_monitor_hold_resume(gfleet: Fleet) -> None:
         report = h.controls(1)[-1]
         assert report.t_s == pytest.approx((report.stamp_ns - t0) / NS, abs=0.05)
 
-        run.wait(timeout=RUN_DURATION_S + 60)
+        run.wait(RUN_DURATION_S + 60)
         log = gfleet.procs.log("ground_run")
         assert run.returncode == 0, log
         assert "agent 2 rejoined the mission (same t0)" in log
@@ -297,8 +297,8 @@ def test_interrupted_run_stops_the_fleet_first(gfleet: Fleet) -> None:
     try:
         wait_for(lambda: all(h.status(i).state in ("running", "holding") for i in (1, 2, 3, 4)),
                  60, "the second run to start")
-        run.send_signal(signal.SIGINT)
-        run.wait(timeout=30)
+        run.signal(signal.SIGINT)
+        run.wait(30)
         log = gfleet.procs.log("ground_run_int")
         assert run.returncode == 130, log
         assert "swarm-ground: interrupted: stop sent to agents 1, 2, 3, 4" in log
