@@ -36,3 +36,5 @@ RUN if ls wheelhouse/*.whl > /dev/null 2>&1; then \
 # as PID 1 and handles SIGTERM itself (every swarm executable does), so `down` is quick.
 COPY scripts/container_entrypoint.py /usr/local/bin/swarm-entrypoint
 ENTRYPOINT ["python", "/usr/local/bin/swarm-entrypoint"]
+# scripts/compose_test.py prunes the dangling images a rebuild leaves, by this label only.
+LABEL io.github.swarm-scaling.image="swarm-scaling"

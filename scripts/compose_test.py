@@ -66,6 +66,7 @@ CONF_SETTINGS = {
 }
 DEBIAN_SUITE = "bookworm"  # its python3 is 3.11, the Dockerfile's FROM python:3.11-slim
 DEBIAN_MIRROR = os.environ.get("SWARM_DEBIAN_MIRROR", "http://deb.debian.org/debian")
+IMAGE_LABEL = "io.github.swarm-scaling.image=swarm-scaling"
 CONVERGED_TOL_M = 0.05
 WHEELHOUSE = REPO / "wheelhouse"
 STAMP = WHEELHOUSE / ".requirements"
@@ -220,6 +221,12 @@ def build_wheelhouse() -> None:
 def project_image() -> str:
     spec = yaml.safe_load(COMPOSE_FILES[0].read_text())
     return spec["x-swarm"]["image"]
+
+
+def build_image() -> None:
+    sh("podman", "build", "-q", "-t", project_image(), REPO, capture=True)
+    # The image a rebuild replaced (~1 GB each): only ours, by the Dockerfile's label.
+    sh("podman", "image", "prune", "-f", "--filter", f"label={IMAGE_LABEL}", capture=True, check=False)
 
 
 def container(service: str) -> str:
@@ -440,7 +447,7 @@ def main(argv: list[str] | None = None) -> int:
         timed("base_image", make_base_image, dockerfile_base())
         timed("wheelhouse", build_wheelhouse)
         say(f"podman build -t {project_image()}")
-        timed("image", lambda: sh("podman", "build", "-q", "-t", project_image(), REPO, capture=True))
+        timed("image", build_image)
         say(f"engine, base image, wheels and image ready: {timings}")
         try:
             t = time.monotonic()
