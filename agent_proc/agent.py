@@ -194,6 +194,8 @@ class Agent:
             return
         self.config = cfg
         self.states.follow(control.neighbours_of(cfg))
+        if not self.opts.lockstep:  # a lockstep plant sends every step's telemetry by design
+            self._stream_for_control(cfg.rate_hz)
         self.config_pub.put(cfg)
         _log.info(
             "configuration %s accepted: %dD, edges %s, rate %g Hz",
@@ -201,6 +203,14 @@ class Agent:
         )
         if self.phase == "waiting_config":
             self._set_phase("configured")
+
+    def _stream_for_control(self, rate_hz: float) -> None:
+        """The vehicle's telemetry at the control rate (each state is published to the fleet:
+        more would cost every agent, the router and the recorder without reaching the law)."""
+        try:
+            self.link.stream_for_control(rate_hz)
+        except VehicleError as exc:
+            _log.warning("could not set the telemetry rate to %g Hz: %s", rate_hz, exc)
 
     # --- state ---------------------------------------------------------------------------------
 

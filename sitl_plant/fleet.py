@@ -83,6 +83,9 @@ __all__ = [
     "SETPOINT_MASKS",
 ]
 
+# The messages the plant streams (LOCAL_POSITION_NED, GLOBAL_POSITION_INT, ATTITUDE).
+STREAMED_MESSAGE_IDS = (32, 33, 30)
+
 # --- inputs and outputs ----------------------------------------------------------------------
 
 
@@ -170,6 +173,11 @@ class Fleet(ParamsMixin, ReportsMixin):
         ).astype(np.int64)
         self.takeoff_alt_param = np.full(n, params.takeoff_alt_m)
         self.max_speed = np.full(n, params.max_speed_m_s)
+        # MAV_CMD_SET_MESSAGE_INTERVAL of the streamed messages, per message id and vehicle:
+        # 0 = the plant's telemetry rate, -1 = off, > 0 = this interval (ns), next due at msg_due_ns.
+        self.msg_interval_ns = {m: np.zeros(n, dtype=np.int64) for m in STREAMED_MESSAGE_IDS}
+        self.msg_due_ns = {m: np.zeros(n, dtype=np.int64) for m in STREAMED_MESSAGE_IDS}
+        self.msg_interval_explicit = np.zeros(n, dtype=bool)  # any of them set for the vehicle
         home_geo = ned_to_geodetic(params.origin, self.home_ned)
         self.home_geo = Geodetic(
             np.atleast_1d(home_geo.lat_deg), np.atleast_1d(home_geo.lon_deg), np.atleast_1d(home_geo.alt_m)
@@ -357,7 +365,7 @@ class Fleet(ParamsMixin, ReportsMixin):
         elif c == CMD_NAV_LAND:
             result = self._enter(i, Mode.LAND)
         elif c == CMD_SET_MESSAGE_INTERVAL:
-            result = MAV_RESULT["ACCEPTED"]  # rates are fixed; the request is acknowledged
+            result = self.set_message_interval(i, p[0], p[1], now_ns)
         elif c == CMD_REQUEST_MESSAGE:
             msg = self.message_on_request(i, int(p[0]), now_ns)
             if msg is None:
@@ -371,6 +379,32 @@ class Fleet(ParamsMixin, ReportsMixin):
         else:
             result = MAV_RESULT["UNSUPPORTED"]
         return result, reply
+
+    def set_message_interval(self, i: int, msg_id: float, interval_us: float, now_ns: int) -> int:
+        """PX4's answer to MAV_CMD_SET_MESSAGE_INTERVAL: the streamed messages (LOCAL_POSITION_NED,
+        GLOBAL_POSITION_INT, ATTITUDE) go out every interval_us (-1: off, 0: the default rate),
+        the first at once; other messages keep their fixed rates (acknowledged all the same)."""
+        m = int(msg_id)
+        if m not in self.msg_interval_ns:
+            return MAV_RESULT["ACCEPTED"]
+        if not math.isfinite(interval_us) or (interval_us < 0 and interval_us != -1):
+            return MAV_RESULT["DENIED"]
+        interval_ns = -1 if interval_us == -1 else int(interval_us * 1000)
+        self.msg_interval_ns[m][i] = interval_ns
+        self.msg_due_ns[m][i] = now_ns
+        self.msg_interval_explicit[i] = any(v[i] != 0 for v in self.msg_interval_ns.values())
+        self._event(i, f"message {m} interval {interval_us:g} us")
+        return MAV_RESULT["ACCEPTED"]
+
+    def next_message_due_ns(self) -> int | None:
+        """The earliest instant a message with a requested interval is due (None: none is)."""
+        if not self.msg_interval_explicit.any():
+            return None
+        due = [
+            self.msg_due_ns[m][(self.msg_interval_ns[m] > 0)] for m in STREAMED_MESSAGE_IDS
+        ]
+        due = [d.min() for d in due if d.size]
+        return int(min(due)) if due else None
 
     def _arm_disarm(self, i: int, p1: float, p2: float) -> int:
         if p1 == 1.0:

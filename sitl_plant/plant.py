@@ -346,7 +346,11 @@ class Plant(DispatchMixin, RadioMixin):
                 self.log_status()
                 if next_status is not None:
                     next_status = now + status_ns
-            wake = min(self._next_step, next_tel, next_slow)
+            due = fleet.next_message_due_ns()  # SET_MESSAGE_INTERVAL rates between the ticks
+            if due is not None and now >= due and now < next_tel:
+                self._send_telemetry(now, regular=False)
+                due = fleet.next_message_due_ns()
+            wake = min(self._next_step, next_tel, next_slow, due if due is not None else next_tel)
             timeout_s = max(0.0, (wake - clock.now_ns()) / NS_PER_S)
             for key, _mask in select(timeout_s):
                 self._receive(key.data)

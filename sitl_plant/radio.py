@@ -2,7 +2,9 @@
 
 Telemetry (LOCAL_POSITION_NED, GLOBAL_POSITION_INT, ATTITUDE) is packed with struct straight
 from the fleet's arrays and framed by swarm.mavlink.codec, one datagram per vehicle and
-destination when bundled. Replies go to the address the request came from; broadcasts go to
+destination when bundled. Each goes out at the plant's telemetry rate unless the vehicle was
+asked for another rate (MAV_CMD_SET_MESSAGE_INTERVAL, per vehicle and message, as PX4 honours
+it: interval in us, -1 off, 0 back to the default rate). Replies go to the address the request came from; broadcasts go to
 the vehicle's agent and to the ground station.
 """
 
@@ -20,7 +22,7 @@ from swarm.errors import VehicleError
 from swarm.geo import ned_to_geodetic
 from swarm.mavlink import codec
 
-__all__ = ["RadioMixin", "arrival_ns", "SO_TIMESTAMPNS"]
+__all__ = ["RadioMixin", "arrival_ns", "SO_TIMESTAMPNS", "TELEMETRY_IDS"]
 
 _log = logging.getLogger("sitl_plant")
 
@@ -29,6 +31,8 @@ _LOCAL = struct.Struct("<Iffffff")
 _GLOBAL = struct.Struct("<IiiiihhhH")
 _ATTITUDE = struct.Struct("<Iffffff")
 _ID_LOCAL, _ID_GLOBAL, _ID_ATTITUDE = 32, 33, 30
+# The streamed messages whose rate MAV_CMD_SET_MESSAGE_INTERVAL sets (in this order).
+TELEMETRY_IDS = (_ID_LOCAL, _ID_GLOBAL, _ID_ATTITUDE)
 _CRC_LOCAL = codec.spec(_ID_LOCAL).crc_extra
 _CRC_GLOBAL = codec.spec(_ID_GLOBAL).crc_extra
 _CRC_ATTITUDE = codec.spec(_ID_ATTITUDE).crc_extra
@@ -148,9 +152,16 @@ class RadioMixin:
             msgs = [fleet.heartbeat(i)] + fleet.slow_messages(i, now) + [fleet.home_position(i, now)]
             self._broadcast(i, [pk.message(name, now, **values) for name, values in msgs])
 
-    def _send_telemetry(self, now: int) -> None:
+    def _send_telemetry(self, now: int, regular: bool = True) -> None:
+        """The telemetry of every vehicle: at each regular tick (the plant's telemetry rate)
+        the messages at their default rate, and whenever called the messages whose requested
+        interval (MAV_CMD_SET_MESSAGE_INTERVAL: fleet.msg_interval_ns) has come due."""
         fleet = self.fleet
-        self._ticks += 1
+        if regular:
+            self._ticks += 1
+        intervals = fleet.msg_interval_ns
+        explicit = fleet.msg_interval_explicit
+        due_ns = fleet.msg_due_ns
         pos = fleet.pos
         vel = fleet.vel
         local = (pos - fleet.home_ned).tolist()
@@ -172,22 +183,45 @@ class RadioMixin:
         socks = self._socks
         bundle = self.cfg.bundle
         for i in range(self.n):
+            if explicit[i]:
+                send = []
+                for m in TELEMETRY_IDS:
+                    interval = intervals[m][i]
+                    if interval == 0:
+                        send.append(regular)
+                    elif interval < 0 or now < due_ns[m][i]:
+                        send.append(False)
+                    else:
+                        send.append(True)
+                        nxt = due_ns[m][i] + interval
+                        due_ns[m][i] = nxt if nxt > now else now + interval
+                send_l, send_g, send_a = send
+                if not (send_l or send_g or send_a):
+                    continue
+            elif not regular:
+                continue
+            else:
+                send_l = send_g = send_a = True
             x, y, z = local[i]
             vx, vy, vz = vel_l[i]
             vxc, vyc, vzc = vcm[i]
             frame = packers[i].frame
-            f1 = frame(_ID_LOCAL, _CRC_LOCAL, pack_l(tb, x, y, z, vx, vy, vz), now)
-            f2 = frame(_ID_GLOBAL, _CRC_GLOBAL, pack_g(tb, lat[i], lon[i], alt[i], rel[i], vxc, vyc, vzc, hdg[i]), now)
-            f3 = frame(_ID_ATTITUDE, _CRC_ATTITUDE, pack_a(tb, 0.0, 0.0, yaw[i], 0.0, 0.0, yaw_rate[i]), now)
+            frames = []
+            if send_l:
+                frames.append(frame(_ID_LOCAL, _CRC_LOCAL, pack_l(tb, x, y, z, vx, vy, vz), now))
+            if send_g:
+                frames.append(frame(_ID_GLOBAL, _CRC_GLOBAL, pack_g(tb, lat[i], lon[i], alt[i], rel[i], vxc, vyc, vzc, hdg[i]), now))
+            if send_a:
+                frames.append(frame(_ID_ATTITUDE, _CRC_ATTITUDE, pack_a(tb, 0.0, 0.0, yaw[i], 0.0, 0.0, yaw_rate[i]), now))
             sock = socks[i]
             try:
                 if bundle:
-                    data = f1 + f2 + f3
+                    data = b"".join(frames)
                     sock.sendto(data, agent_addr[i])
                     if gcs is not None:
                         sock.sendto(data, gcs)
                 else:
-                    for data in (f1, f2, f3):
+                    for data in frames:
                         sock.sendto(data, agent_addr[i])
                         if gcs is not None:
                             sock.sendto(data, gcs)

@@ -114,6 +114,9 @@ class FakeLink:
     def beat(self) -> None:
         self.beat_ns = self.clock.now_ns()
 
+    def stream_for_control(self, rate_hz: float) -> None:
+        self.stream_rate_hz = rate_hz
+
     def state(self):
         from swarm.mavlink.link import VehicleState
 

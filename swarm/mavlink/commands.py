@@ -22,6 +22,7 @@ from swarm.mavlink.conventions import (
     CMD_NAV_LAND,
     CMD_NAV_TAKEOFF,
     CMD_REQUEST_MESSAGE,
+    CMD_SET_MESSAGE_INTERVAL,
     LOCKSTEP_TICK_MASK,
     MAV_FRAME_BODY_NED,
     MAV_FRAME_LOCAL_NED,
@@ -32,6 +33,8 @@ from swarm.mavlink.conventions import (
     result_name,
 )
 from swarm.mavlink.timesync import OriginEstimate
+
+_MSG_ID_ATTITUDE, _MSG_ID_LOCAL_POSITION_NED, _MSG_ID_GLOBAL_POSITION_INT = 30, 32, 33
 
 __all__ = ["VehicleCommands", "send_velocity_target"]
 
@@ -216,6 +219,24 @@ class VehicleCommands:
             "command_long_send", system, component, CMD_REQUEST_MESSAGE, 0,
             float(message_id), 0, 0, 0, 0, 0, 0,
         )
+
+    def set_message_interval(self, message_id: int, rate_hz: float) -> None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL, fire and forget: message_id every 1/rate_hz s (rate_hz
+        <= 0: off). PX4 and ArduPilot honour it; a vehicle that does not keeps its own rates."""
+        system, component = self._target()
+        interval_us = 1e6 / rate_hz if rate_hz > 0 else -1.0
+        self._send(
+            "command_long_send", system, component, CMD_SET_MESSAGE_INTERVAL, 0,
+            float(message_id), float(interval_us), 0, 0, 0, 0, 0,
+        )
+
+    def stream_for_control(self, rate_hz: float) -> None:
+        """Ask the vehicle for what the link uses, at the rate it uses it (PX4's onboard link
+        streams far more by default): LOCAL_POSITION_NED (the state) and ATTITUDE (the yaw) at
+        the control rate, GLOBAL_POSITION_INT (the fallback and the origin check) at 1 Hz."""
+        for message_id, hz in ((_MSG_ID_LOCAL_POSITION_NED, rate_hz), (_MSG_ID_ATTITUDE, rate_hz),
+                               (_MSG_ID_GLOBAL_POSITION_INT, 1.0)):
+            self.set_message_interval(message_id, hz)
 
     def request_origin(self) -> None:
         if self._origin.reported is None:
