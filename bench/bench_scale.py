@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Any
 
 from bench.common import RESULTS, csv, emit, stop_on_sigterm, write_rows
-from bench.fleet import FleetRun, run_fleet, scenario_text
+from bench.fleet import TOPOLOGIES, FleetRun, run_fleet, scenario_text
 from bench.tables import get, largest_ok, median_row, scale_table
 
 __all__ = ["main", "REQUIRED_KEYS", "bench_config", "scale_row"]
@@ -62,9 +62,31 @@ REQUIRED_KEYS = (
 )
 
 
+def floor_deadline_miss_ratio(rate_hz: float, seconds: float = 10.0, loops: int = 2) -> float:
+    """The machine's scheduling floor at this rate, measured now (bench.bench_machine: `loops`
+    bare sleep loops as separate processes): the median of their deadline-miss ratios."""
+    import io
+    import statistics
+    from contextlib import redirect_stdout
+
+    from bench.bench_machine import bench_machine
+
+    with redirect_stdout(io.StringIO()):
+        rows = bench_machine(seconds, loops, rate_hz, True)
+    return float(statistics.median(r["deadline_miss_ratio"] for r in rows if "loop" in r))
+
+
+def _median_of(d: dict[str, Any] | None, *path: str) -> float | None:
+    v: Any = d
+    for k in path:
+        v = v.get(k) if isinstance(v, dict) else None
+    return v
+
+
 def scale_row(
     run: FleetRun, n_agents: int, rate_hz: float, duration_s: float, converge_tol_m: float,
-    scenario_name: str, orchestrate: str,
+    scenario_name: str, orchestrate: str, topology: str = "peer",
+    floor_miss: float | None = None,
 ) -> dict[str, Any]:
     rep, loop, win = run.report, run.report.get("loop", {}), run.window
     row: dict[str, Any] = {
@@ -74,11 +96,16 @@ def scale_row(
         "duration_s": duration_s,
         "scenario": scenario_name,
         "orchestrate": orchestrate,
+        "topology": topology,
         "fleet": run.fleet,
         "agents_reporting": loop.get("agents_reporting"),
         "rate_hz_min": loop.get("rate_hz_min"),
         "rate_hz_median": loop.get("rate_hz_median"),
         "deadline_miss_ratio": loop.get("deadline_miss_ratio"),
+        "floor_deadline_miss_ratio": floor_miss,
+        "cpu_percent_agent_median": _median_of(win, "cpu_percent", "agent", "median"),
+        "rss_mb_agent_median": _median_of(win, "rss_mb", "agent", "median"),
+        "threads_agent_median": _median_of(run.threads_per_agent, "median"),
         "latency_ms": {"p50": run.latency.get("p50"), "p99": run.latency.get("p99")},
         "neighbour_age_ms": {"p50": get(loop, "latency_ms", "p50"), "p99": get(loop, "latency_ms", "p99")},
         "data_age_ms": loop.get("data_age_ms", {"p50": None, "p99": None}),
@@ -109,7 +136,12 @@ def scale_row(
         ),
         "machine_stalls": get(rep, "formation", "machine_stalls"),
         "settling_time_s": get(rep, "formation", "settling_time_s"),
-        "startup_s": run.startup_s,
+        "steady_state_max_abs_error_outside_stalls_m": get(
+            rep, "formation", "machine_stalls", "steady_state_max_abs_error_m_outside"
+        ),
+        "startup_s": run.running_s,  # first agent launched .. every agent running (start acked)
+        "agents_alive_s": run.agents_startup_s,
+        "launch_to_all_alive_s": run.startup_s,
         "upload_attempts": run.upload_attempts,
         "wall_s": run.wall_s,
         "load_avg_1m": {"at_start": run.load_at_start, **(win.get("load_avg_1m") or {})},
@@ -120,6 +152,24 @@ def scale_row(
     }
     _judge(row, n_agents, rate_hz, converge_tol_m)
     return row
+
+
+def _meets_targets(row: dict[str, Any], n_agents: int, rate_hz: float) -> bool:
+    """Issue 14's targets: rate >= 0.95 x nominal, misses <= floor + 1 point, error < 0.05 m
+    outside stalls, no recorder gaps, nobody out of control."""
+    miss, floor = row.get("deadline_miss_ratio"), row.get("floor_deadline_miss_ratio")
+    err = row.get("steady_state_max_abs_error_outside_stalls_m")
+    if err is None:
+        err = row.get("steady_state_max_abs_error_m")
+    return bool(
+        row.get("agents_reporting") == n_agents
+        and row.get("rate_hz_min") is not None and row["rate_hz_min"] >= 0.95 * rate_hz
+        and miss is not None and miss <= (floor or 0.0) + 0.01
+        and err is not None and err < 0.05
+        and row.get("recorder_gaps") == 0
+        and not row.get("agents_that_held") and not row.get("agents_in_error")
+        and not row.get("failure")
+    )
 
 
 def _judge(row: dict[str, Any], n_agents: int, rate_hz: float, tol_m: float) -> None:
@@ -136,6 +186,7 @@ def _judge(row: dict[str, Any], n_agents: int, rate_hz: float, tol_m: float) -> 
     form = {"steady_state_max_abs_error_m": err, "machine_stalls": row.get("machine_stalls")}
     row["converged"] = bool(err is not None and not convergence_failure(form, tol_m))
     row["ok"] = bool(row["holds_rate"] and row["converged"] and not row["failure"])
+    row["meets_issue14_targets"] = _meets_targets(row, n_agents, rate_hz)
 
 
 
@@ -153,6 +204,8 @@ def bench_config(
     runs_dir: Path | None = None,
     scenario_options: dict[str, Any] | None = None,
     fleet_prefix: str = "bs",
+    topology: str = "peer",
+    floor_miss: float | None = None,
 ) -> dict[str, Any]:
     """One configuration (size x rate), repeated; returns its row (medians when repeat > 1)."""
     from swarm.formation.scenario import parse_scenario
@@ -176,9 +229,11 @@ def bench_config(
                 path, n_agents, duration_s, out, orchestrate=orchestrate, warmup_s=warmup_s,
                 startup_timeout_s=startup_timeout_s,
                 fleet=f"{fleet_prefix}{os.getpid()}_{n_agents}_{uuid.uuid4().hex[:6]}",
+                topology=topology,
             )
             runs.append(
-                scale_row(run, n_agents, rate_hz, duration_s, converge_tol_m, scenario.name, orchestrate)
+                scale_row(run, n_agents, rate_hz, duration_s, converge_tol_m, scenario.name,
+                          orchestrate, topology, floor_miss)
             )
             if keep:
                 runs[-1]["run_dir"] = str(out)
@@ -226,6 +281,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="at a rate where a fleet could not even start its mission, record larger"
                    " fleets as skipped instead of running them")
     p.add_argument("--fleet-prefix", default="bs", help="fleet names start with this")
+    p.add_argument("--topology", choices=TOPOLOGIES, default="peer",
+                   help="peer (default): multicast scouting on lo (full mesh); router: clients of one"
+                   " `swarm router`; peer-router: peers connected to a router, no multicast")
+    p.add_argument("--floor-seconds", type=float, default=10.0,
+                   help="seconds of the scheduling-floor measurement at the start, per rate (0: skip)")
     p.add_argument("--results", type=Path, default=RESULTS / "scale.json", help="results file")
     p.add_argument("--json", action="store_true", help="one JSON object per configuration")
     args = p.parse_args(argv)
@@ -235,6 +295,12 @@ def main(argv: list[str] | None = None) -> int:
     options = {"seed": args.seed, "omega_rad_s": args.omega, "perturbation_m": args.perturbation}
     could_not_start: dict[float, int] = {}
     total = len(csv(args.agents, int)) * len(csv(args.rate, float))
+    floors: dict[float, float | None] = {}
+    for rate in csv(args.rate, float):
+        floors[rate] = (floor_deadline_miss_ratio(rate, args.floor_seconds)
+                        if args.floor_seconds > 0 else None)
+        print(f"swarm bench scale: scheduling floor at {rate:g} Hz: deadline-miss ratio"
+              f" {floors[rate]}", file=sys.stderr, flush=True)
     for n in csv(args.agents, int):
         for rate in csv(args.rate, float):
             # Which configuration runs and how many remain (stderr: the tables stay on stdout).
@@ -255,7 +321,13 @@ def main(argv: list[str] | None = None) -> int:
                 orchestrate=args.orchestrate, warmup_s=args.warmup,
                 converge_tol_m=args.converge_tol, startup_timeout_s=args.startup_timeout,
                 runs_dir=args.keep_runs, scenario_options=options, fleet_prefix=args.fleet_prefix,
+                topology=args.topology, floor_miss=floors[rate],
             )
+            print(f"swarm bench scale: {n} agents at {rate:g} Hz ({args.topology}): deadline-miss"
+                  f" ratio {row.get('deadline_miss_ratio')} (floor {floors[rate]}), agent CPU"
+                  f" {row.get('cpu_percent_agent_median')} %, RSS {row.get('rss_mb_agent_median')} MB,"
+                  f" threads {row.get('threads_agent_median')}, startup {row.get('startup_s')} s",
+                  file=sys.stderr, flush=True)
             rows.append(row)
             if row.get("mission_started") is False:
                 could_not_start.setdefault(rate, n)

@@ -34,7 +34,14 @@ from bench.common import PY, REPO
 from bench.sampler import ProcessSampler
 from swarm.process import ProcessGroup, stop_all
 
-__all__ = ["FleetRun", "run_fleet", "scenario_text", "UPLOAD_ATTEMPTS", "WAIT_AGENTS_S"]
+__all__ = [
+    "FleetRun", "run_fleet", "scenario_text", "topology_zenoh", "TOPOLOGIES", "UPLOAD_ATTEMPTS",
+    "WAIT_AGENTS_S",
+]
+
+# How the fleet's processes join Zenoh: peer = multicast scouting on lo (a full mesh); router =
+# clients of one `swarm router`; peer-router = peers that connect to a router, no multicast.
+TOPOLOGIES = ("peer", "router", "peer-router")
 
 _GRACE_S = 10.0
 UPLOAD_ATTEMPTS = 3
@@ -100,7 +107,9 @@ class FleetRun:
     tcp_per_agent: dict[str, float] | None = None
     threads_per_agent: dict[str, float] | None = None
     latency: dict[str, Any] = field(default_factory=dict)
-    startup_s: float | None = None
+    startup_s: float | None = None  # first child started .. every agent alive
+    agents_startup_s: float | None = None  # first agent started .. every agent alive
+    running_s: float | None = None  # first agent started .. every agent acked the start (running)
     upload_attempts: int = 0
     wall_s: float = 0.0
     load_at_start: float = 0.0
@@ -108,6 +117,45 @@ class FleetRun:
     agents_holding: int = 0
     agents_in_error: int = 0
     failure: str = ""
+
+
+def topology_zenoh(topology: str, router_port: int) -> tuple[Any, str | None]:
+    """(ZenohOptions of every process, the router endpoint or None) of a topology."""
+    from swarm.net import transport
+
+    if topology == "peer":
+        return transport.ZenohOptions(), None
+    endpoint = f"tcp/127.0.0.1:{router_port}"
+    if topology == "router":
+        return transport.ZenohOptions(mode="client", connect=(endpoint,), scouting=False), endpoint
+    if topology == "peer-router":
+        return transport.ZenohOptions(mode="peer", connect=(endpoint,), scouting=False), endpoint
+    raise ValueError(f"topology {topology!r}: expected one of {', '.join(TOPOLOGIES)}")
+
+
+def _free_tcp_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def _wait_port(children: ProcessGroup, port: int, timeout_s: float) -> None:
+    import socket
+
+    from swarm.errors import LaunchError
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with socket.socket() as sock:
+            if sock.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        dead = _dead(children)
+        if dead:
+            raise LaunchError(dead)
+        time.sleep(0.1)
+    raise LaunchError(f"router: nothing listens on 127.0.0.1:{port} after {timeout_s:g} s")
 
 
 def _dead(children: ProcessGroup) -> str | None:
@@ -125,13 +173,16 @@ def _stop(children: ProcessGroup, prefixes: tuple[str, ...]) -> None:
     stop_all([c for c in children.children if c.name.startswith(prefixes)], _GRACE_S)
 
 
-def _wait_alive(children: ProcessGroup, fleet: str, role: str, ids: set[str] | None, timeout_s: float) -> None:
+def _wait_alive(
+    children: ProcessGroup, fleet: str, role: str, ids: set[str] | None, timeout_s: float,
+    zenoh_options: Any = None,
+) -> None:
     from swarm.errors import LaunchError
     from swarm.net import transport
 
     # Not `with`: under a saturated CPU the close can time out (zenoh.ZError) after the wait
     # succeeded; that must not fail the run.
-    session = transport.open_session(transport.ZenohOptions())
+    session = transport.open_session(zenoh_options or transport.ZenohOptions())
     try:
         watcher = transport.LivelinessWatcher(session, fleet, role)
         try:
@@ -187,37 +238,43 @@ def _direct(
     startup_timeout_s: float,
     result: FleetRun,
     on_mid_mission: Callable[[], None] = lambda: None,
+    topology: str = "peer",
 ) -> None:
     """Recorder, plant, agents as `swarm run` starts them; the mission by one-shot ground
     commands (no monitor). Sets result.startup_s (first child to every agent alive) and
     result.upload_attempts."""
     from swarm.commands.run import RunPlan, plan_commands
     from swarm.errors import LaunchError
-    from swarm.net import transport
 
+    zenoh_options, router_endpoint = topology_zenoh(topology, _free_tcp_port())
     plan = RunPlan(
         scenario=scenario_path,
         out=out,
         fleet=fleet,
         duration_s=duration_s,
         agents=list(range(1, n_agents + 1)),
-        zenoh=transport.ZenohOptions(),
-        router_endpoint=None,
+        zenoh=zenoh_options,
+        router_endpoint=router_endpoint,
         agent_port_base=ports[0],
         plant_port_base=ports[1],
     )
     by_name = {c.name: c for c in plan_commands(plan)}
     started = time.monotonic()
+    if router_endpoint is not None:
+        children.start("router", by_name["router"].argv)
+        _wait_port(children, int(router_endpoint.rsplit(":", 1)[1]), 30)
     children.start("recorder", by_name["recorder"].argv)
-    _wait_alive(children, fleet, "recorder", None, 60)
+    _wait_alive(children, fleet, "recorder", None, 60, zenoh_options)
     children.start("plant", by_name["plant"].argv)
-    _wait_alive(children, fleet, "plant", None, 60)
+    _wait_alive(children, fleet, "plant", None, 60, zenoh_options)
+    launched = time.monotonic()
     for i in plan.agents:
         children.start(f"agent{i}", by_name[f"agent{i}"].argv)
-    _wait_alive(children, fleet, "agent", {str(i) for i in plan.agents}, startup_timeout_s)
+    _wait_alive(children, fleet, "agent", {str(i) for i in plan.agents}, startup_timeout_s, zenoh_options)
     result.startup_s = time.monotonic() - started
+    result.agents_startup_s = time.monotonic() - launched
     ground = [PY, "-m", "ground_station"]
-    common = ["--fleet", fleet, "--timeout", "5", "--retries", "3"]
+    common = ["--fleet", fleet, "--timeout", "5", "--retries", "3"] + zenoh_options.to_argv()
     # A fresh ground station session may not have discovered every agent's config queryable
     # yet although the agent is alive (seen with 25 agents under load: "nothing serves
     # .../config" at once): upload again after a pause; agents accept the same config twice.
@@ -236,6 +293,7 @@ def _direct(
             time.sleep(3.0)
     _ground(children, "ground_start", ground + ["start", str(scenario_path)] + common
             + ["--ready-timeout", "180", "--start-delay", "1"], 300)
+    result.running_s = time.monotonic() - launched
     # t0 = (start sent) + 1 s; the start command returns once every agent acked it.
     end = time.monotonic() + 1.0 + duration_s
     mid = end - duration_s / 2.0
@@ -290,6 +348,7 @@ def run_fleet(
     warmup_s: float = 3.0,
     startup_timeout_s: float = 300.0,
     fleet: str | None = None,
+    topology: str = "peer",
 ) -> FleetRun:
     """One real run; every process it starts is stopped before it returns."""
     from sitl_plant.testing import free_udp_base
@@ -320,7 +379,7 @@ def run_fleet(
 
                 _direct(
                     children, scenario_path, n_agents, fleet, duration_s, out, ports,
-                    startup_timeout_s, result, measure_pss,
+                    startup_timeout_s, result, measure_pss, topology,
                 )
         except SwarmError as exc:
             result.failure = str(exc)
@@ -330,6 +389,7 @@ def run_fleet(
             if orchestrate != "launcher":
                 _stop(children, ("agent", "plant"))
                 _stop(children, ("recorder",))
+                _stop(children, ("router",))
             children.stop_all()
     result.wall_s = time.monotonic() - started
     mcap = out / ("launcher/run.mcap" if orchestrate == "launcher" else "run.mcap")
