@@ -1,6 +1,7 @@
-"""`swarm router [--listen ENDPOINT] [--zenoh-config FILE]`: a Zenoh router for multi-host runs.
+"""`swarm router [--listen ENDPOINT] [--connect ENDPOINT] [--zenoh-config FILE]`: a Zenoh router for multi-host runs.
 
-A Python session in router mode (no zenohd needed): the fleet's clients `--connect` to it.
+A Python session in router mode (no zenohd needed): the fleet's clients `--connect` to it, and
+`--connect` (repeatable) joins it to the routers of other hosts (one router per host).
 With --zenoh-config (e.g. the ACL config of swarm.net.security) the file keeps its own
 endpoints unless --listen is given; otherwise it listens on tcp/0.0.0.0:7447.
 """
@@ -22,6 +23,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--listen", action="append", default=None, help="endpoint (default tcp/0.0.0.0:7447)"
     )
+    parser.add_argument(
+        "--connect", action="append", default=None, metavar="ENDPOINT",
+        help="another host's router, e.g. tcp/10.0.0.2:7447 (repeatable)",
+    )
     parser.add_argument("--zenoh-config", metavar="FILE", default=os.environ.get("ZENOH_CONFIG"))
     parser.add_argument("--no-scouting", action="store_true")
     return parser
@@ -35,6 +40,7 @@ def main(argv: list[str]) -> int:
     opts = ZenohOptions(
         mode="router",
         listen=tuple(args.listen or default_listen),
+        connect=tuple(args.connect or ()),
         config_file=args.zenoh_config,
         scouting=not args.no_scouting,
     )
