@@ -363,15 +363,22 @@ def run_fleet(out: Path, args: argparse.Namespace) -> dict:
     return notes
 
 
-def down(notes: dict) -> None:
+def down(notes: dict, out: Path) -> None:
     label = f"label=io.podman.compose.project={PROJECT}"
     t = time.monotonic()
-    # All at once (podman stops the containers it is given in parallel), and each service's
-    # exit code kept: 137 means it ignored SIGTERM until the 10 s timeout.
-    running = sh("podman", "ps", "-q", "--filter", label, capture=True, check=False).stdout.split()
-    if running:
-        sh("podman", "stop", "-t", "10", *running, capture=True, check=False)
+    # The fleet first, all at once (podman stops the containers it is given in parallel), the
+    # router last: a Zenoh client whose router is gone can hang in its session's close until
+    # the SIGKILL. Each service's exit code is kept: 137 = it outlived the 10 s SIGTERM timeout.
+    running = sh("podman", "ps", "--filter", label, "--format",
+                 '{{.Names}} {{index .Labels "com.docker.compose.service"}}', capture=True,
+                 check=False).stdout.splitlines()
+    fleet = [line.split()[0] for line in running if line.split()[1:] != ["router"]]
+    router = [line.split()[0] for line in running if line.split()[1:] == ["router"]]
+    for group in (fleet, router):
+        if group:
+            sh("podman", "stop", "-t", "10", *group, capture=True, check=False)
     notes["stop_s"] = round(time.monotonic() - t, 2)
+    collect_logs(out)
     notes["exit_codes"] = dict(
         line.split() for line in sh(
             "podman", "ps", "-a", "--filter", label, "--format",
@@ -454,8 +461,7 @@ def main(argv: list[str] | None = None) -> int:
             notes |= run_fleet(args.out, args)
             timings["run"] = round(time.monotonic() - t, 2)
         finally:
-            collect_logs(args.out)
-            down(notes)
+            down(notes, args.out)
         rep = report(Path(notes["mcap"]))
         if args.kill_agent:
             code = 0 if notes["recorder_exit"] == 0 else 1
