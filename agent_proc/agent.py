@@ -90,6 +90,10 @@ class AgentOptions:
     lockstep_timeout_s: float = 5.0  # wall seconds to wait for a neighbour's state of this tick
 
 
+def _no_ack(*_args: object) -> None:
+    """Stands in for CommandListener.ack while a scheduled command is applied."""
+
+
 class Agent:
     """The lifecycle and the loop. Construct with an open session and an open vehicle link.
 
@@ -140,6 +144,7 @@ class Agent:
         self._recover_tried_ns: int | None = None
         self._engaged = False  # lockstep: holds a configuration and the mission schedule
         self._late_neighbours: set[int] = set()  # lockstep: waited out once, not waited for again
+        self._scheduled: list[FleetCommand] = []  # commands with a later at_ns (lockstep schedule)
 
         f, me = self.fleet, self.me
         # Everything declared on the session, released in reverse order by shutdown().
@@ -380,7 +385,17 @@ class Agent:
             self._vehicle_failed(str(exc))
         self._apply_pending_config()
         for cmd in self.commands.drain():
-            self._on_command(cmd)
+            if cmd.at_ns is not None and cmd.at_ns > self.clock.now_ns():
+                self._schedule(cmd)
+            else:
+                self._on_command(cmd)
+        if self._scheduled:
+            now = self.clock.now_ns()
+            due = [c for c in self._scheduled if c.at_ns is not None and c.at_ns <= now]
+            if due:
+                self._scheduled = [c for c in self._scheduled if c not in due]
+                for cmd in due:
+                    self._on_command(cmd, ack=False)
         if self.phase == "error":
             self._maybe_recover()
         if self.phase == "landing" and not self.link.armed:
@@ -552,7 +567,20 @@ class Agent:
 
     # --- fleet commands ------------------------------------------------------------------------
 
-    def _on_command(self, cmd: FleetCommand) -> None:
+    def _schedule(self, cmd: FleetCommand) -> None:
+        """A command for a later instant (the lockstep schedule): acked now, applied on the
+        first tick at or after cmd.at_ns (then refused or not as at that tick, in the log)."""
+        if any(c.cmd_id == cmd.cmd_id for c in self._scheduled):
+            self.commands.ack(cmd, True, "already scheduled")
+            return
+        self._scheduled.append(cmd)
+        at_s = (cmd.at_ns - SIM_EPOCH_NS) / NS_PER_S if cmd.at_ns is not None else 0.0
+        _log.info("%s scheduled at sim t = %.3f s", cmd.kind, at_s)
+        self.commands.ack(cmd, True, f"scheduled at sim t = {at_s:.3f} s")
+
+    def _on_command(self, cmd: FleetCommand, ack: bool = True) -> None:
+        # A scheduled command was acked when it came: its outcome goes to the log only.
+        reply = self.commands.ack if ack else _no_ack
         why = refusal(
             cmd.kind,
             self.phase,
@@ -562,17 +590,17 @@ class Agent:
         )
         if why:
             _log.warning("refused %s: %s", cmd.kind, why)
-            self.commands.ack(cmd, False, why)
+            reply(cmd, False, why)
             return
         try:
             note = getattr(self, f"_cmd_{cmd.kind}")(cmd)
         except VehicleError as exc:
             self.last_error = str(exc)
             _log.error("%s failed: %s", cmd.kind, exc)
-            self.commands.ack(cmd, False, str(exc))
+            reply(cmd, False, str(exc))
             return
         _log.info("%s accepted%s", cmd.kind, f" ({note})" if note else "")
-        self.commands.ack(cmd, True, note or "")
+        reply(cmd, True, note or "")
 
     def _begin_takeoff(self) -> str:
         if self.phase in ("arming", "taking_off", "ready"):

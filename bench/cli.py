@@ -9,6 +9,7 @@
     swarm bench scale       multi-process runs over fleet sizes and rates
     swarm bench fidelity    sim continuous vs sim sampled vs distributed run
     swarm bench faults      kills, hangs, 20% loss, 50 ms delay on real fleets (times, errors)
+    swarm bench lockstep    lockstep runs of 4, 25, 100 agents: real-time factor, error vs sampled sim
     swarm bench quick       a few-minute subset of all of the above (`make bench`)
 """
 
@@ -29,6 +30,7 @@ BENCHMARKS = {
     "scale": "bench.bench_scale",
     "fidelity": "bench.bench_fidelity",
     "faults": "bench.bench_faults",
+    "lockstep": "bench.bench_lockstep",
     "quick": "bench.quick",
 }
 

@@ -169,9 +169,10 @@ def _command(
     *,
     t0_ns: int | None = None,
     expect: Iterable[int] | None = None,
+    at_ns: int | None = None,
 ) -> CommandReport:
     """Send a command and print its ack table."""
-    report = station.command(kind, ids, t0_ns=t0_ns, expect=expect)
+    report = station.command(kind, ids, t0_ns=t0_ns, expect=expect, at_ns=at_ns)
     if out is not None:
         extra = ""
         if report.t0_ns is not None:
@@ -257,10 +258,13 @@ def takeoff_budget_s(altitude_m: float, margin_s: float = 2.0) -> float:
     return stream_s + climb_s + margin_s
 
 
-def schedule_lockstep(station: GroundStation, mission: Mission, *, out: _Out | None = None) -> int:
-    """Lockstep: the whole schedule before sim time moves. One start command with
+def schedule_lockstep(
+    station: GroundStation, mission: Mission, duration_s: float, *, out: _Out | None = None
+) -> int:
+    """Lockstep: the whole schedule before sim time moves. A start command with
     t0 = now + the take-off budget, on the lockstep grid (the agents take off on it and start
-    at t0); the stop follows when the sim clock passes t0 + duration. Returns t0."""
+    at t0), and a stop scheduled at t0 + duration (FleetCommand.at_ns: the agents ack it at
+    once and apply it on their first tick at or after that instant). Returns t0."""
     ids = mission.agent_ids
     rate_hz = float(mission.scenario.rate_hz) if mission.scenario is not None else 50.0
     period_ns = int(round(NS_PER_S / rate_hz))
@@ -275,6 +279,7 @@ def schedule_lockstep(station: GroundStation, mission: Mission, *, out: _Out | N
             f" {(t0_ns - SIM_EPOCH_NS) / NS_PER_S:.3f} s (take-off budget {budget_s:.2f} s)"
         )
     station.require_acked(_command(station, out, "start", ids, t0_ns=t0_ns))
+    station.require_acked(_command(station, out, "stop", ids, at_ns=t0_ns + int(duration_s * NS_PER_S)))
     return t0_ns
 
 
@@ -479,7 +484,7 @@ def _run_mission(station: GroundStation, opts: GroundOptions, mission: Mission, 
         rejoiner.note_uploaded(report)
         rejoiner.stage = "configured"
         if opts.lockstep:
-            t0_ns = schedule_lockstep(station, mission, out=io)
+            t0_ns = schedule_lockstep(station, mission, duration_s, out=io)
             took_off()
         else:
             t0_ns = start_mission(
@@ -522,7 +527,8 @@ def _run_mission(station: GroundStation, opts: GroundOptions, mission: Mission, 
         f" rejoins {sum(rejoiner.rejoined.values())}"
     )
     station.stop_event.clear()
-    station.require_acked(_command(station, io, "stop", ids))
+    if not opts.lockstep:  # lockstep: the stop was scheduled with the start
+        station.require_acked(_command(station, io, "stop", ids))
     if opts.land:
         station.require_acked(_command(station, io, "land", ids))
     return EXIT_OK

@@ -279,6 +279,7 @@ class GroundStation:
         expect: Iterable[int] | None = None,
         timeout_s: float | None = None,
         retries: int | None = None,
+        at_ns: int | None = None,
     ) -> CommandReport:
         """Send a fleet command and collect one ack per agent (targets None: every agent,
         expecting `expect`, default the agents alive now)."""
@@ -297,6 +298,7 @@ class GroundStation:
             issued_ns=issued_ns,
             t0_ns=t0_ns,
             targets=target_list,
+            at_ns=at_ns,
         )
         acks = {}
         if expected:

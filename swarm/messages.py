@@ -266,6 +266,9 @@ class FleetCommand(_Msg, kw_only=True):
     issued_ns: StampNs
     t0_ns: StampNs | None = None  # start: the common mission epoch
     targets: list[int] | None = None  # None = every agent
+    # Lockstep schedule: acked at once, applied on the first control tick at or after this
+    # (sim) instant; None = at once.
+    at_ns: StampNs | None = None
 
 
 class CommandAck(_Msg, kw_only=True):

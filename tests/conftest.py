@@ -47,3 +47,20 @@ def paper_run(tmp_path_factory) -> RunResult:
             continue
         return RunResult(out, proc.returncode, proc.stdout, proc.stderr, fleet)
     raise AssertionError("unreachable")
+
+
+@pytest.fixture(scope="session")
+def paper_lockstep_run(tmp_path_factory) -> RunResult:
+    """The same `swarm run` of the paper's square in lockstep simulated time (issue 15): the
+    plant steps only when every agent sent its tick, so a busy or frozen machine cannot bend
+    the run, and its accuracy is judged on the raw maximum (no stall exclusion, no retry)."""
+    out = tmp_path_factory.mktemp("paper_lockstep_run")
+    fleet = new_fleet("lrun")
+    base = free_port_base(8)
+    argv = [
+        PY, "-m", "swarm", "run", str(REPO / "scenarios" / "paper_square.toml"), "--lockstep",
+        "--out", str(out), "--duration", "14", "--fleet", fleet,
+        "--agent-port-base", str(base), "--plant-port-base", str(base + 4),
+    ]
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=600, cwd=REPO)
+    return RunResult(out, proc.returncode, proc.stdout, proc.stderr, fleet)

@@ -17,7 +17,23 @@ from swarm.recording.report import convergence_failure
 pytestmark = pytest.mark.slow
 
 
+def test_lockstep_run_converges_on_the_raw_maximum(paper_lockstep_run):
+    """The accuracy of a whole run, judged where the machine cannot bend it: in lockstep."""
+    run = paper_lockstep_run
+    assert run.returncode == 0, run.stderr + run.stdout
+    report = json.loads((run.out / "report.json").read_text())
+    form = report["formation"]
+    print(f"lockstep: steady-state max |e| {form['steady_state_max_abs_error_m']:.5f} m, {report['lockstep']}")
+    assert form["steady_state_max_abs_error_m"] < 0.05  # raw: no stall exclusion
+    assert not (form.get("machine_stalls") or {}).get("count")
+    ang = form["angular_velocity_rad_s"]
+    assert ang["measured"] == pytest.approx(ang["expected_mean"], rel=0.02)
+    assert report["lockstep"]["real_time_factor"] > 0
+    assert "converged" in run.stdout
+
+
 def test_run_converges_and_writes_the_run_directory(paper_run):
+    """The real-time whole run (the default), judged as swarm run judges itself."""
     assert paper_run.returncode == 0, paper_run.stderr + paper_run.stdout
     out = paper_run.out
     for name in ("run.mcap", "report.json", "formation.png"):

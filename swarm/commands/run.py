@@ -226,7 +226,8 @@ class _Run:
             self._wait_alive(session, "plant", None, 30)
             for agent_id in self.plan.agents:
                 self._start(by_name[f"agent{agent_id}"])
-            self._wait_alive(session, "agent", {str(i) for i in self.plan.agents}, 60)
+            # Many agent processes start slowly on a small machine (imports on 2 cores).
+            self._wait_alive(session, "agent", {str(i) for i in self.plan.agents}, max(60, 2 * len(self.plan.agents)))
             self._start(by_name["ground"])
             ground = by_name["ground"]
             if self.plan.lockstep:
@@ -308,6 +309,14 @@ def _summarise(report: dict) -> list[str]:
             f"loop rate min {_fmt(loop.get('rate_hz_min'))} Hz, deadline misses "
             f"{_fmt(loop.get('deadline_miss_ratio'))}, latency p50 {_fmt(lat.get('p50'))} ms "
             f"p99 {_fmt(lat.get('p99'))} ms"
+        )
+    lockstep = report.get("lockstep")
+    if lockstep:
+        dropped = lockstep.get("dropped_vehicles") or []
+        lines.append(
+            f"lockstep: {lockstep.get('steps')} steps of {_fmt(lockstep.get('period_s'))} s, real-time factor"
+            f" {_fmt(lockstep.get('real_time_factor'))} (sim {_fmt(lockstep.get('sim_span_s'))} s in wall"
+            f" {_fmt(lockstep.get('wall_span_s'))} s)" + (f", dropped vehicles {dropped}" if dropped else "")
         )
     return lines
 

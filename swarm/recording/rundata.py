@@ -188,8 +188,9 @@ def load_run(path: str | Path) -> RunData:
                     run.t0_ns = cmd.t0_ns
                     run.end_ns = None
                 elif cmd.kind in ("stop", "land") and run.t0_ns is not None:
-                    if run.end_ns is None and cmd.issued_ns > run.t0_ns:
-                        run.end_ns = cmd.issued_ns
+                    end = cmd.at_ns if cmd.at_ns is not None else cmd.issued_ns  # scheduled: at_ns
+                    if run.end_ns is None and end > run.t0_ns:
+                        run.end_ns = end
             elif kind is AgentStatus:
                 status = decode(rec.data, AgentStatus)
                 if run.t0_ns is None and status.mission_t0_ns is not None:
