@@ -239,6 +239,7 @@ def _direct(
     result: FleetRun,
     on_mid_mission: Callable[[], None] = lambda: None,
     topology: str = "peer",
+    router_port: int = 0,
 ) -> None:
     """Recorder, plant, agents as `swarm run` starts them; the mission by one-shot ground
     commands (no monitor). Sets result.startup_s (first child to every agent alive) and
@@ -246,7 +247,7 @@ def _direct(
     from swarm.commands.run import RunPlan, plan_commands
     from swarm.errors import LaunchError
 
-    zenoh_options, router_endpoint = topology_zenoh(topology, _free_tcp_port())
+    zenoh_options, router_endpoint = topology_zenoh(topology, router_port or _free_tcp_port())
     plan = RunPlan(
         scenario=scenario_path,
         out=out,
@@ -366,7 +367,8 @@ def run_fleet(
     result = FleetRun(fleet=fleet, out=out, load_at_start=os.getloadavg()[0])
     children = ProcessGroup(logs, cwd=REPO, grace_s=_GRACE_S)
     started = time.monotonic()
-    with ProcessSampler(fleet) as sampler:
+    router_port = _free_tcp_port()
+    with ProcessSampler(fleet, also=f"tcp/127.0.0.1:{router_port}") as sampler:
         try:
             if orchestrate == "launcher":
                 _launcher(children, scenario_path, fleet, duration_s, out, ports,
@@ -379,7 +381,7 @@ def run_fleet(
 
                 _direct(
                     children, scenario_path, n_agents, fleet, duration_s, out, ports,
-                    startup_timeout_s, result, measure_pss, topology,
+                    startup_timeout_s, result, measure_pss, topology, router_port,
                 )
         except SwarmError as exc:
             result.failure = str(exc)

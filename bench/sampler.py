@@ -66,8 +66,11 @@ class ProcessSampler:
     """Every interval_s: the processes with `--fleet <fleet>` in their command line (psutil),
     their CPU time and RSS, the 1-minute load average and the machine's busy CPU time."""
 
-    def __init__(self, fleet: str, interval_s: float = 1.0) -> None:
+    def __init__(self, fleet: str, interval_s: float = 1.0, also: str | None = None) -> None:
+        """also: a command-line argument that marks one more process of the run (the router's
+        --listen endpoint: a router serves any fleet, so it has no --fleet)."""
         self.fleet = fleet
+        self.also = also
         self.interval_s = interval_s
         self.samples: list[_Sample] = []
         self._known: dict[int, tuple[psutil.Process, str]] = {}
@@ -88,7 +91,7 @@ class ProcessSampler:
             if pid in self._known:
                 continue
             cmdline = proc.info["cmdline"] or []
-            if _in_fleet(cmdline, self.fleet):
+            if _in_fleet(cmdline, self.fleet) or (self.also is not None and self.also in cmdline):
                 self._known[pid] = (proc, _role(cmdline))
 
     def sample_once(self) -> None:
