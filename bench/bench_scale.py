@@ -59,6 +59,15 @@ REQUIRED_KEYS = (
     "rss_mb_total",
     "recorder_gaps",
     "steady_state_max_abs_error_m",
+    # issue 14
+    "topology",
+    "floor_deadline_miss_ratio",
+    "cpu_percent_agent_median",
+    "rss_mb_agent_median",
+    "pss_mb_total",
+    "threads_agent_median",
+    "startup_s",
+    "steady_state_max_abs_error_outside_stalls_m",
 )
 
 
