@@ -319,7 +319,8 @@ class Plant(DispatchMixin, RadioMixin):
                 # datagrams that queued meanwhile are applied at their kernel arrival times,
                 # as the vehicles would have, instead of all at once after the gap.
                 self._catch_up(now)
-            if now >= self._next_step:
+            stepped = now >= self._next_step
+            if stepped:
                 self._advance_to(now)
             if now >= next_tel:
                 self._send_telemetry(now)
@@ -332,6 +333,12 @@ class Plant(DispatchMixin, RadioMixin):
                     missed = (now - next_tel) // tel_ns + 1
                     self.counters.bump("telemetry_late", int(missed))
                     next_tel += missed * tel_ns
+            elif stepped and fleet.msg_interval_explicit.any():
+                # SET_MESSAGE_INTERVAL rates between the ticks, sent on the step grid (the
+                # fleet stands at a step, as at a tick): at most one step late.
+                due = fleet.next_message_due_ns()
+                if due is not None and now >= due:
+                    self._send_telemetry(now, regular=False)
             if now >= next_slow:
                 self._send_slow(now)
                 next_slow += NS_PER_S
@@ -346,11 +353,7 @@ class Plant(DispatchMixin, RadioMixin):
                 self.log_status()
                 if next_status is not None:
                     next_status = now + status_ns
-            due = fleet.next_message_due_ns()  # SET_MESSAGE_INTERVAL rates between the ticks
-            if due is not None and now >= due and now < next_tel:
-                self._send_telemetry(now, regular=False)
-                due = fleet.next_message_due_ns()
-            wake = min(self._next_step, next_tel, next_slow, due if due is not None else next_tel)
+            wake = min(self._next_step, next_tel, next_slow)
             timeout_s = max(0.0, (wake - clock.now_ns()) / NS_PER_S)
             for key, _mask in select(timeout_s):
                 self._receive(key.data)
