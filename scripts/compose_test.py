@@ -314,14 +314,17 @@ def collect_mcap(out: Path) -> Path:
 
 def remove_leftovers() -> None:
     """Containers, volumes and networks of earlier runs that died before their `down`."""
-    fmt = '{{index .Labels "io.podman.compose.project"}}'
     for kind, ls in (("container", ["ps", "-a"]), ("volume", ["volume", "ls"]), ("network", ["network", "ls"])):
-        names = sh("podman", *ls, "--format", f"{{{{.Name}}}} {fmt}" if kind != "container" else f"{{{{.Names}}}} {fmt}",
-                   capture=True, check=False).stdout.splitlines()
-        stale = [n.split()[0] for n in names if len(n.split()) == 2 and n.split()[1].startswith(PROJECT_PREFIX)]
+        listing = sh("podman", *ls, "--format", "json", capture=True, check=False).stdout
+        stale = []
+        for item in json.loads(listing or "[]"):  # podman 4.3 spells the keys per kind
+            labels = item.get("Labels") or item.get("labels") or {}
+            name = (item.get("Names") or [None])[0] or item.get("Name") or item.get("name")
+            if labels.get("io.podman.compose.project", "").startswith(PROJECT_PREFIX):
+                stale.append(name)
         if stale:
             say(f"removing {kind}s left by an earlier run: {' '.join(stale)}")
-            rm = ["rm", "-f"] if kind == "container" else [kind, "rm", "-f"]
+            rm = ["rm", "-f", "-t", "0"] if kind == "container" else [kind, "rm", "-f"]
             sh("podman", *rm, *stale, capture=True, check=False)
 
 
