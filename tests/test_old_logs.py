@@ -11,7 +11,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-import zenoh
 from foxglove_client import decode_protobuf
 from mcap.reader import make_reader
 
@@ -31,7 +30,7 @@ def _rerecord(src: Path, out: Path) -> None:
     recorder = Recorder(None, fleet, out)  # type: ignore[arg-type]  # no session: fed by hand
     with RunWriter(out) as writer:
         for rec in iter_records(src, lambda t: "/viz/" not in t):
-            recorder._handle(writer, rec.topic, rec.data, rec.log_time_ns, zenoh.SampleKind.PUT)
+            recorder._handle(writer, rec.topic, rec.data, rec.log_time_ns)
 
 
 @pytest.fixture(scope="module")

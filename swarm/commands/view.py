@@ -15,10 +15,14 @@ import signal
 import threading
 import time
 
-import zenoh
-
 from swarm.net import keys
-from swarm.net.transport import ZenohOptions, add_zenoh_args, declare_alive, open_session
+from swarm.net.transport import (
+    RawSubscriber,
+    ZenohOptions,
+    add_zenoh_args,
+    declare_alive,
+    open_session,
+)
 from swarm.recording.live import DEFAULT_PORT, LiveFeed, LiveServer
 from swarm.recording.mcap_io import channel_format
 
@@ -48,10 +52,9 @@ def main(argv: list[str]) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     samples: queue.SimpleQueue = queue.SimpleQueue()
 
-    def on_sample(sample: zenoh.Sample) -> None:
+    def on_put(key_expr: str, payload: bytes) -> None:
         # Only stamp and enqueue: never block inside the Zenoh runtime.
-        if sample.kind == zenoh.SampleKind.PUT:
-            samples.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        samples.put((key_expr, payload, time.time_ns()))
 
     # The fleet-wide channels exist from the start (in every client's first advertisement);
     # the agents' appear with their first sample.
@@ -78,13 +81,13 @@ def main(argv: list[str]) -> int:
         worker = threading.Thread(target=pump, name="live-feed", daemon=True)
         worker.start()
         with open_session(ZenohOptions.from_args(args)) as session:
-            sub = session.declare_subscriber(keys.fleet_all(fleet), on_sample)
+            sub = RawSubscriber(session, keys.fleet_all(fleet), on_put)
             token = declare_alive(session, fleet, "viewer", os.getpid())
             print(f"swarm view: {keys.fleet_all(fleet)} on {server.url}", flush=True)
             while not stop.wait(0.2):
                 pass
             token.undeclare()
-            sub.undeclare()
+            sub.close()
         samples.put(_STOP)
         worker.join(5)
         print(f"swarm view: served {feed.samples} samples", flush=True)

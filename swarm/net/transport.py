@@ -50,6 +50,7 @@ __all__ = [
     "StatePublisher",
     "ReliablePublisher",
     "ReplayPublisher",
+    "RawSubscriber",
     "LatestCache",
     "FaultInjection",
     "Inbox",
@@ -181,6 +182,45 @@ class ReplayPublisher(_Publisher):
     def matched(self) -> bool:
         """Does a subscriber match the key right now?"""
         return bool(self._pub.matching_status.matching)
+
+
+class RawSubscriber(_Declared):
+    """Every PUT on `key_expr` as (key, payload bytes), for tools that keep what crossed the wire
+    (the recorder, the live view), so that zenoh's own types stay in this room.
+
+    With `on_put` the callback runs in Zenoh's thread for each sample: it must only hand the
+    sample over, never block. Without it the samples wait in Zenoh's FIFO (`capacity` deep) for
+    `try_recv()`, which never blocks.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key_expr: str,
+        on_put: Callable[[str, bytes], None] | None = None,
+        *,
+        capacity: int = 65536,
+    ) -> None:
+        self.key = key_expr
+        if on_put is not None:
+
+            def on_sample(sample: zenoh.Sample) -> None:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    on_put(str(sample.key_expr), sample.payload.to_bytes())
+
+            self._sub = session.declare_subscriber(key_expr, on_sample)
+        else:
+            self._sub = session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(capacity))
+        self._declare(self._sub)
+
+    def try_recv(self) -> tuple[str, bytes] | None:
+        """The next PUT waiting in the FIFO, or None at once when there is none."""
+        while True:
+            sample = self._sub.try_recv()
+            if sample is None:
+                return None
+            if sample.kind == zenoh.SampleKind.PUT:
+                return str(sample.key_expr), sample.payload.to_bytes()
 
 
 @dataclass(frozen=True)

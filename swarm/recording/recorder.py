@@ -41,13 +41,12 @@ from pathlib import Path
 from typing import Any
 
 import msgspec
-import zenoh
 
 from swarm.clock import NS_PER_S, SIM_EPOCH_NS
 from swarm.errors import RecordingError, WireError
 from swarm.messages import ClockSample, DesignRecord, TruthFrame, decode
 from swarm.net import keys
-from swarm.net.transport import declare_alive
+from swarm.net.transport import RawSubscriber, declare_alive
 from swarm.recording.foxglove import VizBuilder
 from swarm.recording.mcap_io import (
     SCENARIO_METADATA,
@@ -150,7 +149,7 @@ class Recorder:
 
     def __init__(
         self,
-        session: zenoh.Session,
+        session: Any,
         fleet: str,
         out: str | Path,
         *,
@@ -222,19 +221,17 @@ class Recorder:
         key = keys.fleet_all(self.fleet)
         if self._handler == "callback":
 
-            def on_sample(sample: zenoh.Sample) -> None:
+            def on_put(key_expr: str, payload: bytes) -> None:
                 # Only stamp and enqueue: never block or parse inside the Zenoh runtime.
-                q.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns(), sample.kind))
+                q.put((key_expr, payload, time.time_ns()))
 
-            self._sub = self.session.declare_subscriber(key, on_sample)
+            self._sub = RawSubscriber(self.session, key, on_put)
         else:
             # Zenoh's own FIFO: its threads enqueue without taking the GIL, so a busy writer
             # thread cannot delay the session's receive path; a receive thread stamps the
             # samples (0.5 ms polling) and moves them to the queue. Measured no better than the
             # callback (bench/bench_recorder.py), so it is the alternative, not the default.
-            self._sub = self.session.declare_subscriber(
-                key, zenoh.handlers.FifoChannel(self._fifo_capacity)
-            )
+            self._sub = RawSubscriber(self.session, key, capacity=self._fifo_capacity)
             self._rx_thread = threading.Thread(target=self._receive, name="mcap-rx", daemon=True)
             self._rx_thread.start()
         self._token = declare_alive(self.session, self.fleet, "recorder", self._ident)
@@ -246,7 +243,7 @@ class Recorder:
             self._rx_thread.join()  # it drains what Zenoh already holds before it returns
             self._rx_thread = None
         if self._sub is not None:
-            self._sub.undeclare()
+            self._sub.close()
             self._sub = None
         if self._token is not None:
             self._token.undeclare()
@@ -300,7 +297,7 @@ class Recorder:
                     return
                 time.sleep(idle_s)  # recv() would block holding the subscriber (no undeclare)
                 continue
-            q.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns(), sample.kind))
+            q.put((*sample, time.time_ns()))
 
     def _run(self) -> None:
         assert self._writer is not None
@@ -327,13 +324,11 @@ class Recorder:
             self.error = f"{type(exc).__name__}: {exc}"
             self.failed.set()
 
-    def _handle(self, writer: RunWriter, key: str, payload: bytes, recv_ns: int, kind: Any) -> None:
+    def _handle(self, writer: RunWriter, key: str, payload: bytes, recv_ns: int) -> None:
         """Record one sample as it came; what cannot be read of it is counted, never raised.
 
         Only the writer's own errors (a failing disk) propagate and end the recording.
         """
-        if kind != zenoh.SampleKind.PUT:
-            return
         bad = False
         try:
             head = _stamp_decoder.decode(payload)
