@@ -66,6 +66,7 @@ LINK_LOST_S = 3.0
 STATUS_PERIOD_S = 0.5
 RECOVER_PERIOD_S = 3.0  # at most one automatic takeoff -> start(t0) attempt per period
 HEARTBEAT_FRESH_S = 1.5  # heartbeats come at 1 Hz: younger than this = the link is back
+SETPOINT_RESEND_S = 0.25  # lockstep: wall seconds without the next instant before a resend
 
 
 @dataclass(frozen=True)
@@ -153,11 +154,13 @@ class Agent:
             self.states = keep(
                 StateExchange(
                     session, f, me, self.counter, may_publish=self.controls_vehicle,
-                    faults=opts.faults,
+                    faults=opts.faults, reliable=opts.lockstep,
                 )
             )
             self.state_pub = self.states.publisher
-            self.control_pub = keep(transport.StatePublisher(session, keys.agent_control(f, me)))
+            # Lockstep: nothing may be dropped (the record of a deterministic run is complete).
+            control_pub = transport.ReliablePublisher if opts.lockstep else transport.StatePublisher
+            self.control_pub = keep(control_pub(session, keys.agent_control(f, me)))
             self.status_pub = keep(transport.ReliablePublisher(session, keys.agent_status(f, me)))
             self.config_pub = keep(
                 transport.ReliablePublisher(session, keys.agent_config_active(f, me))
@@ -317,7 +320,10 @@ class Agent:
                     self._close_tick(tick_ns)
                     next_ns = tick_ns + self.period_ns()
                 continue
-            clock.sleep_until_ns(next_ns)
+            while not clock.wait_until_ns(next_ns, SETPOINT_RESEND_S) and not self.stop.is_set():
+                # No telemetry of the next instant: a datagram (our setpoint, or the plant's
+                # telemetry) may have been lost; the same setpoint again is harmless.
+                self.link.resend_setpoint()
             if self.stop.is_set():
                 break
             tick_ns = clock.now_ns()

@@ -37,7 +37,10 @@ class StateExchange:
         *,
         may_publish: Callable[[], bool],
         faults: transport.FaultInjection | None = None,
+        reliable: bool = False,
     ) -> None:
+        """reliable: publish states reliably, blocking on congestion (lockstep: a dropped state
+        would make a neighbour wait out its timeout and leave the sim timeline)."""
         self.session = session
         self.fleet = fleet
         self.me = agent_id
@@ -49,7 +52,8 @@ class StateExchange:
         self._lock = threading.Lock()
         self._own: AgentState | None = None
         self._fresh = False  # published since the last tick
-        self.publisher = transport.StatePublisher(session, keys.agent_state(fleet, agent_id))
+        publisher = transport.ReliablePublisher if reliable else transport.StatePublisher
+        self.publisher = publisher(session, keys.agent_state(fleet, agent_id))
 
     # --- own state (MAVLink reader thread and tick) ----------------------------------------
 

@@ -147,8 +147,20 @@ class VehicleCommands:
                 frame=frame, type_mask=autopilot.setpoint_mask, time_boot_ms=boot_ms,
             )
             self.setpoints_sent += 1
+            self._last_setpoint = (system, component, (vx, vy, vz), frame, autopilot.setpoint_mask, boot_ms)
 
     setpoints_sent = 0  # SET_POSITION_TARGET_LOCAL_NED sent (velocity setpoints and ticks)
+    _last_setpoint: tuple | None = None
+
+    def resend_setpoint(self) -> None:
+        """The last setpoint or tick again, unchanged (lockstep: after a lost datagram)."""
+        last, conn = self._last_setpoint, self._conn
+        if last is None or conn is None:
+            return
+        system, component, velocity, frame, mask, boot_ms = last
+        with self._send_lock:
+            send_velocity_target(conn.mav, system, component, velocity, frame=frame, type_mask=mask,
+                                 time_boot_ms=boot_ms)
 
     def send_tick(self, time_boot_ms: int) -> None:
         """A lockstep plant's bare tick: a setpoint that ignores every field (TICK_MASK of
@@ -163,6 +175,9 @@ class VehicleCommands:
                 frame=MAV_FRAME_LOCAL_NED, type_mask=LOCKSTEP_TICK_MASK, time_boot_ms=int(time_boot_ms),
             )
             self.setpoints_sent += 1
+            self._last_setpoint = (
+                system, component, (0.0, 0.0, 0.0), MAV_FRAME_LOCAL_NED, LOCKSTEP_TICK_MASK, int(time_boot_ms)
+            )
 
     def command_long(
         self,
