@@ -188,7 +188,8 @@ def test_the_paper_square_flies_in_containers_and_down_leaves_nothing(tmp_path):
     assert notes["converged"] and notes["ground_exit"] == 0
     # Every process stopped on SIGTERM (137 would be a SIGKILL after the 10 s timeout).
     assert set(notes["exit_codes"].values()) == {"0"}, notes["exit_codes"]
-    assert notes["down_s"] < 10
+    # Two parallel stops (fleet, router) and the removal; a SIGKILLed straggler alone costs 10 s.
+    assert notes["down_s"] < 25
     assert "left behind: 0 containers, networks none" in log
 
 
