@@ -110,6 +110,10 @@ def test_two_runs_are_identical_frame_by_frame_even_on_a_busy_machine(quiet_run,
         form = _report(run.out)["formation"]
         assert form["steady_state_max_abs_error_m"] < 0.05  # the raw maximum: no stall exclusion
         assert not (form.get("machine_stalls") or {}).get("count")
+    # The stop is scheduled at t0 + duration (FleetCommand.at_ns): the reports agree too.
+    form_a, form_b = _report(quiet_run.out)["formation"], _report(busy_run.out)["formation"]
+    for key in ("steady_state_max_abs_error_m", "rms_error_m", "final_max_abs_error_m", "settling_time_s"):
+        assert form_a[key] == form_b[key], key
 
 
 def test_lockstep_agrees_with_the_sampled_simulation(quiet_run, tmp_path):
