@@ -126,11 +126,15 @@ class LockstepLoop:
         cfg = plant.cfg
         self.plant = plant
         self.period_ns = int(cfg.lockstep_period_ms) * 1_000_000
-        if self.period_ns <= 0 or self.period_ns % plant._step_ns:
-            raise VehicleError(
-                f"--lockstep-period-ms {cfg.lockstep_period_ms}: must be a positive multiple of the"
-                f" integration step {plant._step_ns / 1e6:g} ms (--rate-hz {cfg.rate_hz:g})"
-            )
+        if self.period_ns <= 0:
+            raise VehicleError(f"--lockstep-period-ms {cfg.lockstep_period_ms}: must be > 0")
+        if self.period_ns % plant._step_ns:
+            # Physics substeps must tile the period: the first whole division of it at or
+            # below the --rate-hz step (e.g. 50 ms at 250 Hz: 16 substeps of 3.125 ms).
+            k = -(-self.period_ns // plant._step_ns)
+            while self.period_ns % k:
+                k += 1
+            plant._step_ns = self.period_ns // k
         self.speed: float | None = cfg.speed
         self.barrier = Barrier(plant.n, cfg.lockstep_timeout_s)
         self.step = 0
