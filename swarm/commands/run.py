@@ -90,9 +90,9 @@ def plan_commands(plan: RunPlan) -> list[Child]:
 
     children: list[Child] = []
     if plan.router_endpoint:
-        router = _py("swarm") + ["router", "--listen", plan.router_endpoint, "--no-scouting"]
+        router = _py("swarm") + ["router", "--listen", plan.router_endpoint]
         if plan.secure_configs is not None:
-            router += ["--zenoh-config", str(plan.secure_configs["router"])]
+            router += ["--zenoh-config", str(plan.secure_configs["router"]), "--no-scouting"]
         children.append(Child("router", router))
     children.append(
         Child(
@@ -358,8 +358,16 @@ def _parser(prog: str, demo: bool) -> argparse.ArgumentParser:
         "--speed", default="max", metavar="X|max",
         help="with --lockstep: pace sim time to X times wall time when it can; max (default): no pacing",
     )
-    parser.add_argument("--router", action="store_true", help="run through `swarm router` (clients)")
-    parser.add_argument("--router-port", type=int, default=7447)
+    parser.add_argument(
+        "--router", action="store_true",
+        help=f"every process a client of one `swarm router` (the default from {ROUTER_FROM_AGENTS} agents)",
+    )
+    parser.add_argument(
+        "--peer", action="store_true",
+        help="peer mode with multicast scouting on lo (a full mesh: every process connects to"
+        f" every other; the default below {ROUTER_FROM_AGENTS} agents)",
+    )
+    parser.add_argument("--router-port", type=int, default=0, help="the router's TCP port (default: a free one)")
     parser.add_argument(
         "--secure", action="store_true",
         help="through a router with user/password login and a per-identity ACL, and MAVLink "
@@ -367,7 +375,10 @@ def _parser(prog: str, demo: bool) -> argparse.ArgumentParser:
     )
     parser.add_argument("--tls", action="store_true", help="with --secure: TLS to the router")
     parser.add_argument("--agent-port-base", type=int, default=DEFAULT_AGENT_PORT_BASE)
-    parser.add_argument("--plant-port-base", type=int, default=DEFAULT_PLANT_PORT_BASE)
+    parser.add_argument(
+        "--plant-port-base", type=int, default=None,
+        help=f"default {DEFAULT_PLANT_PORT_BASE}, or right after the agents' ports when a large fleet's would overlap",
+    )
     parser.add_argument(
         "--converge-tol", type=float, default=0.1,
         help="max steady-state |e| (m) outside the machine's stalls for the run to count as converged (exit 1 otherwise)",
@@ -377,6 +388,18 @@ def _parser(prog: str, demo: bool) -> argparse.ArgumentParser:
 
 
 RUN_FILES = ("run*.mcap", "report.json", "formation.png", "logs/*.log", "logs/exit_codes.json")
+
+
+# Fleets of this many agents or more run through a router by default (see run()).
+ROUTER_FROM_AGENTS = 10
+
+
+def _free_tcp_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
 
 
 def _prepare_out(out: Path, overwrite: bool) -> None:
@@ -403,12 +426,25 @@ def run(args: argparse.Namespace, scenario_path: Path) -> int:
     zenoh_opts = transport.ZenohOptions.from_args(args)
     router_endpoint = None
     n_agents = scenario_agent_count(scenario)
-    if args.router or args.secure or args.tls:
+    # The topology (issue 14, measured here): from ROUTER_FROM_AGENTS agents every process is a
+    # client of one router (25 agents: 23% less of the machine than the peer mesh, one connection
+    # per agent; henneberg_20 converges through it, not as peers); smaller fleets stay peers (the
+    # paper square: latency p50 7.6 ms against 18.4 ms, max |e| 0.008 m against 0.020 m).
+    # --router / --peer choose; Zenoh flags of one's own (--connect, --zenoh-mode,
+    # --zenoh-config) are used as given, without a router of the run's own.
+    own_zenoh = bool(args.connect or args.zenoh_config or args.zenoh_mode != "peer")
+    by_size = n_agents >= ROUTER_FROM_AGENTS and not (args.peer or own_zenoh)
+    if args.router or args.secure or args.tls or by_size:
         scheme = "tls" if args.tls else "tcp"
-        router_endpoint = f"{scheme}/127.0.0.1:{args.router_port}"
+        router_endpoint = f"{scheme}/127.0.0.1:{args.router_port or _free_tcp_port()}"
         zenoh_opts = transport.ZenohOptions(
             mode="client", connect=(router_endpoint,), scouting=False
         )
+    plant_port_base = args.plant_port_base
+    if plant_port_base is None:
+        plant_port_base = DEFAULT_PLANT_PORT_BASE
+        if args.agent_port_base < plant_port_base + n_agents and plant_port_base < args.agent_port_base + n_agents:
+            plant_port_base = args.agent_port_base + n_agents
     secure_configs = mavlink_keys = None
     secrets = None
     if args.secure or args.tls:
@@ -434,7 +470,7 @@ def run(args: argparse.Namespace, scenario_path: Path) -> int:
         zenoh=zenoh_opts,
         router_endpoint=router_endpoint,
         agent_port_base=args.agent_port_base,
-        plant_port_base=args.plant_port_base,
+        plant_port_base=plant_port_base,
         secure_configs=secure_configs,
         mavlink_keys=mavlink_keys,
         autopilots=tuple(scenario.autopilots),
