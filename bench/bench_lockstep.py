@@ -43,7 +43,9 @@ def lockstep_row(n_agents: int, rate_hz: float, duration_s: float, work: Path) -
     scen = work / f"lockstep-{n_agents}.toml"
     scen.write_text(scenario_text(n_agents, rate_hz, duration_s))
     out = work / f"run-{n_agents}"
-    base = 30000 + (uuid.uuid4().int % 50) * 400
+    # Below the kernel's ephemeral range (32768..): 100 agents' Zenoh sessions bind ephemeral
+    # ports, which would otherwise collide with the vehicles' fixed ones.
+    base = 20000 + (uuid.uuid4().int % 25) * 500
     started = time.monotonic()
     run = _swarm(
         ["run", str(scen), "--lockstep", "--speed", "max", "--out", str(out),
