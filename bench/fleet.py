@@ -8,7 +8,7 @@ during the measurement. `orchestrate="launcher"` runs `swarm run` instead (monit
 Every process is a swarm.process child in its own session, stopped before run_fleet returns.
 
 What a run yields (FleetRun): the report (swarm.recording.report.build_report), the
-neighbour-state-to-setpoint latency (report.control_latencies), the processes' CPU and memory
+neighbour-state-to-setpoint latency (timing.control_latencies), the processes' CPU and memory
 over the mission window (bench.sampler), startup time, the plant's counters and a failure text.
 
 scenario_text makes the scenario of one configuration: the paper's square for 4 agents, else a
@@ -355,7 +355,8 @@ def run_fleet(
     from sitl_plant.testing import free_udp_base
     from swarm.errors import SwarmError
     from swarm.formation.scenario import load_scenario
-    from swarm.recording.report import build_report, control_latencies
+    from swarm.recording.report import build_report
+    from swarm.recording.timing import control_latencies
 
     scenario = load_scenario(scenario_path)
     fleet = fleet or f"bs{os.getpid()}_{n_agents}_{uuid.uuid4().hex[:6]}"

@@ -4,7 +4,7 @@ live on host 1 and the agents are spread over all four hosts (network namespaces
 
 The fleet (8 agents, a generated minimally rigid formation at 20 Hz) converges as `swarm run`
 judges it, and the report gives the state latency between agents on one host (one router) and
-on two hosts (two routers): swarm.recording.report.latency_by_host.
+on two hosts (two routers): swarm.recording.timing.latency_by_host.
 """
 
 from __future__ import annotations
@@ -100,7 +100,8 @@ def commands(fleet: str, scenario: Path, mcap: Path) -> dict[str, tuple[str, lis
 
 
 def test_four_hosts_with_a_router_each(netns_ok, procs: Procs, fleet: str, tmp_path: Path):
-    from swarm.recording.report import convergence_failure, latency_by_host
+    from swarm.recording.report import convergence_failure
+    from swarm.recording.timing import latency_by_host
 
     mcap = tmp_path / "run.mcap"
     cmds = commands(fleet, _scenario(tmp_path / "multihost.toml"), mcap)

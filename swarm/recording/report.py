@@ -27,15 +27,14 @@ import numpy as np
 
 from swarm.formation import scaling
 from swarm.messages import DesignRecord
-from swarm.recording.rundata import RunData, iter_control_heads, load_run
+from swarm.recording.rundata import RunData, load_run
+from swarm.recording.timing import lockstep_summary
 
 __all__ = [
     "Geometry",
     "STALL_GAP_S",
     "STALL_SETTLE_S",
     "build_report",
-    "control_latencies",
-    "latency_by_host",
     "convergence_failure",
     "edge_geometry",
     "format_report",
@@ -408,45 +407,6 @@ def _messages(run: RunData) -> dict[str, dict[str, int]]:
     }
 
 
-def lockstep_summary(mcap_path: str | Path) -> dict[str, Any] | None:
-    """A lockstep run's sim time against wall time, from its swarm/<fleet>/clock samples
-    (recorded with log_time = sim time, publish_time = wall receive time); None for a real-time
-    run. real_time_factor = sim span / wall span from the first step to the last sample."""
-    from swarm.messages import ClockSample, decode
-    from swarm.recording.mcap_io import iter_records
-
-    first: tuple[int, int] | None = None
-    last: tuple[int, int] | None = None
-    sample: ClockSample | None = None
-    drops: set[int] = set()
-    for rec in iter_records(mcap_path, lambda topic: topic.endswith("/clock")):
-        try:
-            sample = decode(rec.data, ClockSample)
-        except Exception:  # counted as undecodable by the message table already
-            continue
-        drops.update(sample.dropped)
-        if sample.step < 1:
-            continue  # sim time still standing at its start: not part of the pace
-        if first is None:
-            first = (sample.stamp_ns, rec.publish_time_ns)
-        last = (sample.stamp_ns, rec.publish_time_ns)
-    if sample is None:
-        return None
-    sim_s = wall_s = 0.0
-    if first is not None and last is not None:
-        sim_s = (last[0] - first[0]) / 1e9
-        wall_s = (last[1] - first[1]) / 1e9
-    return {
-        "period_s": sample.period_ns / 1e9,
-        "speed": sample.speed,
-        "steps": sample.step,
-        "sim_span_s": sim_s,
-        "wall_span_s": wall_s,
-        "real_time_factor": sim_s / wall_s if wall_s > 0 else None,
-        "dropped_vehicles": sorted(drops),
-    }
-
-
 def build_report(
     mcap_path: str | Path,
     scenario: Any = None,
@@ -542,51 +502,6 @@ def convergence_failure(form: dict, tol_m: float) -> str:
             f" {allowance:.3g} m the longest freeze ({1e3 * stalls['longest_s']:.0f} ms) explains"
         )
     return ""
-
-
-def control_latencies(mcap_path: str | Path) -> dict[str, Any]:
-    """Neighbour-state-to-setpoint latency over the mission: for every control report and every
-    neighbour state it used, (control instant + compute time) - the state's stamp, in ms."""
-    lat_ms: list[float] = []
-    holding = reports = 0
-    for c in iter_control_heads(mcap_path):
-        if c.t_s is None or c.t_s < 0:
-            continue
-        reports += 1
-        holding += c.holding
-        sent_ns = c.stamp_ns + c.timing.compute_s * 1e9
-        lat_ms.extend((sent_ns - nb.stamp_ns) / 1e6 for nb in c.neighbours)
-    arr = np.asarray(lat_ms, dtype=float)
-    return {
-        "p50": float(np.percentile(arr, 50)) if arr.size else None,
-        "p99": float(np.percentile(arr, 99)) if arr.size else None,
-        "reports": reports,
-        "holding_reports": holding,
-    }
-
-
-def latency_by_host(mcap_path: str | Path, host_of: dict[int, str]) -> dict[str, dict[str, Any]]:
-    """control_latencies split by where the neighbour runs: `same_host` (the neighbour and the
-    agent on one host) and `cross_host` (through two routers), each {p50, p99, n} in ms; a
-    multi-host run's state latency (host_of: agent id -> host name)."""
-    split: dict[str, list[float]] = {"same_host": [], "cross_host": []}
-    for c in iter_control_heads(mcap_path):
-        if c.t_s is None or c.t_s < 0 or c.agent_id not in host_of:
-            continue
-        sent_ns = c.stamp_ns + c.timing.compute_s * 1e9
-        for nb in c.neighbours:
-            if nb.agent_id in host_of:
-                where = "same_host" if host_of[nb.agent_id] == host_of[c.agent_id] else "cross_host"
-                split[where].append((sent_ns - nb.stamp_ns) / 1e6)
-    out: dict[str, dict[str, Any]] = {}
-    for where, values in split.items():
-        arr = np.asarray(values, dtype=float)
-        out[where] = {
-            "p50": float(np.percentile(arr, 50)) if arr.size else None,
-            "p99": float(np.percentile(arr, 99)) if arr.size else None,
-            "n": int(arr.size),
-        }
-    return out
 
 
 def _fmt(x: Any, unit: str = "", digits: int = 4) -> str:
