@@ -18,6 +18,9 @@ the mission t0. Once the vehicle's heartbeat is fresh again it re-runs takeoff -
 itself (at most once per RECOVER_PERIOD_S) and is back in "running" with the same t0; a stop
 or land command ends that.
 
+The fleet commands are carried out in agent_proc.fleet_commands, the lockstep loop is in
+agent_proc.lockstep_loop (both mixins of Agent, on its state).
+
 Per tick, in this order (the command goes out as early as possible):
     latest own state -> [flying] compute + send the setpoint -> [running] publish ControlReport
     -> apply a new configuration -> handle fleet commands -> [error] recover
@@ -29,13 +32,14 @@ from __future__ import annotations
 import contextlib
 import logging
 import threading
-import time
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from agent_proc.exchange import StateExchange
-from agent_proc.lifecycle import OFFBOARD_PHASES, Phase, refusal
-from swarm.clock import NS_PER_S, SIM_EPOCH_NS, Clock, WallClock
+from agent_proc.fleet_commands import FleetCommands
+from agent_proc.lifecycle import OFFBOARD_PHASES, Phase
+from agent_proc.lockstep_loop import LockstepLoop
+from swarm.clock import NS_PER_S, Clock, WallClock
 from swarm.errors import SwarmError, VehicleError, WireError
 from swarm.formation import control
 from swarm.mavlink.link import VehicleLink, VehicleState
@@ -60,13 +64,11 @@ OnExit = Literal["hold", "land", "none"]
 OFFBOARD_STREAM_S = 1.0  # PX4 wants setpoints streaming before the switch to OFFBOARD
 READY_ALTITUDE_TOL_M = 0.25
 READY_CLIMB_TOL_M_S = 0.4
-TAKEOFF_GROUND_M = 0.3  # below this height above home an ArduPilot vehicle takes off by command
 MODE_GRACE_S = 2.5  # heartbeats come at 1 Hz: the mode we asked for may show up that late
 LINK_LOST_S = 3.0
 STATUS_PERIOD_S = 0.5
 RECOVER_PERIOD_S = 3.0  # at most one automatic takeoff -> start(t0) attempt per period
 HEARTBEAT_FRESH_S = 1.5  # heartbeats come at 1 Hz: younger than this = the link is back
-SETPOINT_RESEND_S = 0.25  # lockstep: wall seconds without the next instant before a resend
 
 
 @dataclass(frozen=True)
@@ -91,11 +93,7 @@ class AgentOptions:
     lockstep_timeout_s: float = 5.0  # wall seconds to wait for a neighbour's state of this tick
 
 
-def _no_ack(*_args: object) -> None:
-    """Stands in for CommandListener.ack while a scheduled command is applied."""
-
-
-class Agent:
+class Agent(FleetCommands, LockstepLoop):
     """The lifecycle and the loop. Construct with an open session and an open vehicle link.
 
     Use as a context manager (or call shutdown()): leaving it leaves the vehicle as on_exit
@@ -290,94 +288,6 @@ class Agent:
                 next_ns += skipped * period
         return 0
 
-    def run_lockstep(self) -> int:
-        """Lockstep: tick on the plant's sim time, each tick closed by exactly one setpoint.
-
-        Until the agent holds its configuration and the mission schedule (a takeoff or start
-        command), it ticks on wall time and sends nothing: sim time stands while the ground
-        station uploads. From then on each tick waits for the telemetry of its instant
-        (clock.sleep_until_ns) and ends with one setpoint stamped with that instant: the control
-        law's, or a bare tick (link.send_tick) when this agent does not fly, so the plant never
-        waits on an idle agent. The plant advances one period per step, so the next tick is
-        this tick's instant + period (telemetry of the next instant may arrive during this tick,
-        once our setpoint is out: the clock is read once, at the tick's start); after a drop
-        (the plant went on without us) the next tick is the plant's current instant.
-        """
-        self._publish_status(force=True)
-        clock = self.clock
-        next_ns = clock.now_ns()
-        while not self.stop.is_set():
-            if not self._engaged:
-                self.stop.wait(self.period_ns() / NS_PER_S)
-                if self.stop.is_set():
-                    break
-                tick_ns = clock.now_ns()
-                self.tick()
-                self._engaged = self.config is not None and (
-                    self.phase not in ("waiting_config", "configured") or self.pending_t0_ns is not None
-                )
-                if self._engaged:
-                    self._close_tick(tick_ns)
-                    next_ns = tick_ns + self.period_ns()
-                continue
-            while not clock.wait_until_ns(next_ns, SETPOINT_RESEND_S) and not self.stop.is_set():
-                # No telemetry of the next instant: a datagram (our setpoint, or the plant's
-                # telemetry) may have been lost; the same setpoint again is harmless.
-                self.link.resend_setpoint()
-            if self.stop.is_set():
-                break
-            tick_ns = clock.now_ns()
-            self.tick()
-            self._close_tick(tick_ns)
-            next_ns = tick_ns + self.period_ns()
-        return 0
-
-    def _close_tick(self, tick_ns: int) -> None:
-        """Lockstep: the tick ends with a setpoint stamped with its instant (a bare tick if the
-        tick sent none)."""
-        if self.link.setpoints_sent == self._setpoints_at_tick:
-            try:
-                self.link.send_tick((tick_ns - SIM_EPOCH_NS) // 1_000_000)
-            except VehicleError as exc:
-                _log.warning("lockstep tick: %s", exc)
-
-    def _await_neighbours(self, cfg: AgentConfig, t_ns: int) -> None:
-        """Lockstep: before computing the tick at t_ns, wait until each live neighbour's state
-        for t_ns is here. Waited for: neighbours whose last state is from the previous tick (they
-        are publishing); not: those whose liveliness is gone or that stopped publishing (the
-        staleness logic, in sim time, decides the hold). A neighbour that does not come within
-        lockstep_timeout_s of wall time is waited out once and not again until it catches up."""
-        period = self.period_ns()
-        deadline = time.monotonic() + self.opts.lockstep_timeout_s
-        delay = 0.0002
-        wanted = control.neighbours_of(cfg)
-        while not self.stop.is_set():
-            states = self.states.neighbour_states()
-            alive = self.liveliness.alive()
-            missing = []
-            for nid in wanted:
-                st = states.get(nid)
-                if st is not None and st.stamp_ns >= t_ns:
-                    self._late_neighbours.discard(nid)
-                    continue
-                if str(nid) not in alive or nid in self._late_neighbours:
-                    continue
-                if st is not None and st.stamp_ns < t_ns - period:
-                    continue  # not publishing (error, stopped): nothing to wait for
-                missing.append(nid)
-            if not missing:
-                return
-            if time.monotonic() >= deadline:
-                _log.warning(
-                    "lockstep: no state of neighbours %s for sim t = %.3f s within %g s (wall):"
-                    " computing without them", missing, (t_ns - SIM_EPOCH_NS) / 1e9,
-                    self.opts.lockstep_timeout_s,
-                )
-                self._late_neighbours.update(missing)
-                return
-            time.sleep(delay)
-            delay = min(delay * 2, 0.005)
-
     def tick(self, deadline_missed: bool = False) -> None:
         self._ticks += 1
         if self.opts.lockstep:
@@ -570,131 +480,6 @@ class Agent:
             self._publish_status(force=True)
             return
         self.pending_t0_ns = t0
-
-    # --- fleet commands ------------------------------------------------------------------------
-
-    def _schedule(self, cmd: FleetCommand) -> None:
-        """A command for a later instant (the lockstep schedule): acked now, applied on the
-        first tick at or after cmd.at_ns (then refused or not as at that tick, in the log)."""
-        if any(c.cmd_id == cmd.cmd_id for c in self._scheduled):
-            self.commands.ack(cmd, True, "already scheduled")
-            return
-        self._scheduled.append(cmd)
-        at_s = (cmd.at_ns - SIM_EPOCH_NS) / NS_PER_S if cmd.at_ns is not None else 0.0
-        _log.info("%s scheduled at sim t = %.3f s", cmd.kind, at_s)
-        self.commands.ack(cmd, True, f"scheduled at sim t = {at_s:.3f} s")
-
-    def _on_command(self, cmd: FleetCommand, ack: bool = True) -> None:
-        # A scheduled command was acked when it came: its outcome goes to the log only.
-        reply = self.commands.ack if ack else _no_ack
-        why = refusal(
-            cmd.kind,
-            self.phase,
-            has_config=self.config is not None,
-            t0_ns=cmd.t0_ns,
-            running_t0_ns=self.t0_ns if self.phase == "running" else None,
-        )
-        if why:
-            _log.warning("refused %s: %s", cmd.kind, why)
-            reply(cmd, False, why)
-            return
-        try:
-            note = getattr(self, f"_cmd_{cmd.kind}")(cmd)
-        except VehicleError as exc:
-            self.last_error = str(exc)
-            _log.error("%s failed: %s", cmd.kind, exc)
-            reply(cmd, False, str(exc))
-            return
-        _log.info("%s accepted%s", cmd.kind, f" ({note})" if note else "")
-        reply(cmd, True, note or "")
-
-    def _begin_takeoff(self) -> str:
-        if self.phase in ("arming", "taking_off", "ready"):
-            return f"already {self.phase}"
-        autopilot = self.link.autopilot
-        if autopilot is not None and autopilot.takeoff_by_command:
-            return self._begin_takeoff_by_command()
-        self.link.arm(retries=2)
-        self.last_error = ""
-        self._offboard_since_ns = None
-        self._set_phase("arming")
-        return ""
-
-    def _begin_takeoff_by_command(self) -> str:
-        """ArduPilot: GUIDED, arm, MAV_CMD_NAV_TAKEOFF to the mission altitude (on the ground);
-        airborne already (after a stop or an error), GUIDED and the velocity climb as on PX4."""
-        assert self.config is not None
-        self.link.set_mode_offboard(retries=2)
-        self.link.arm(retries=2)
-        state = self.link.state()
-        on_ground = state is None or state.relative_alt_m < TAKEOFF_GROUND_M
-        if on_ground:
-            self.link.takeoff(self.config.altitude_m, retries=2)
-        self._climb_by_command = on_ground
-        self.last_error = ""
-        self._offboard_since_ns = self.clock.now_ns()
-        self._set_phase("taking_off")
-        return "take-off command" if on_ground else "airborne: climbing by setpoints"
-
-    def _cmd_takeoff(self, cmd: FleetCommand) -> str:
-        note = self._begin_takeoff()
-        if self._recover_t0_ns is not None and self.pending_t0_ns is None:
-            # In error during a mission a takeoff is the recovery: it goes on to start(t0).
-            self.pending_t0_ns = self._recover_t0_ns
-            note = note or f"back into the mission (t0 {self._recover_t0_ns})"
-        return note
-
-    def _cmd_start(self, cmd: FleetCommand) -> str:
-        assert cmd.t0_ns is not None
-        if self.phase == "running":
-            return "already running"
-        note = self._begin_takeoff() if self.phase not in ("arming", "taking_off", "ready") else ""
-        self.pending_t0_ns = cmd.t0_ns
-        late_s = (self.clock.now_ns() - cmd.t0_ns) / 1e9
-        if self.phase != "ready":
-            note = "taking off first"
-        elif late_s > 0:
-            note = f"joining at t = {late_s:.2f} s"
-        return note
-
-    def _cmd_hold(self, cmd: FleetCommand) -> str:
-        self.commanded_hold = True
-        return ""
-
-    def _cmd_resume(self, cmd: FleetCommand) -> str:
-        was = self.commanded_hold
-        self.commanded_hold = False
-        out = self._last_out
-        if out is not None and out.stale_neighbours:
-            return f"still holding: stale neighbours {out.stale_neighbours}"
-        return "" if was else "was not holding"
-
-    def _cmd_stop(self, cmd: FleetCommand) -> str:
-        if self.phase == "stopped":
-            return "already stopped"
-        self._leave_mission()
-        self.link.hold(retries=2)
-        self._set_phase("stopped")
-        return ""
-
-    def _cmd_land(self, cmd: FleetCommand) -> str:
-        if self.phase in ("landing", "landed"):
-            return f"already {self.phase}"
-        self._leave_mission()
-        self.link.land(retries=2)
-        self._set_phase("landing")
-        return ""
-
-    def _leave_mission(self) -> None:
-        self._stop_vehicle_now()
-        self._climb_by_command = False
-        self.commanded_hold = False
-        self._recover_t0_ns = None
-        self.pending_t0_ns = None
-        self.t0_ns = None
-        self._offboard_since_ns = None
-        self._last_out = None
-        self._prev_control_ns = None
 
     # --- status --------------------------------------------------------------------------------
 
