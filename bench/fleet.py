@@ -177,32 +177,22 @@ def _wait_alive(
     children: ProcessGroup, fleet: str, role: str, ids: set[str] | None, timeout_s: float,
     zenoh_options: Any = None,
 ) -> None:
-    from swarm.errors import LaunchError
+    from swarm.errors import LaunchError, TransportError
     from swarm.net import transport
+
+    def check() -> None:
+        dead = _dead(children)
+        if dead:
+            raise LaunchError(dead)
 
     # Not `with`: under a saturated CPU the close can time out (zenoh.ZError) after the wait
     # succeeded; that must not fail the run.
     session = transport.open_session(zenoh_options or transport.ZenohOptions())
     try:
-        watcher = transport.LivelinessWatcher(session, fleet, role)
         try:
-            deadline = time.monotonic() + timeout_s
-            while time.monotonic() < deadline:
-                up = watcher.alive()
-                if (ids is None and up) or (ids is not None and ids <= up):
-                    return
-                dead = _dead(children)
-                if dead:
-                    raise LaunchError(dead)
-                time.sleep(0.1)
-            up = watcher.alive()
-            missing = sorted((ids or {"?"}) - up, key=lambda x: (len(x), x))
-            raise LaunchError(
-                f"{role}: {len(missing)} not alive after {timeout_s:g} s"
-                f" ({len(up)} up; missing {', '.join(missing[:10])}{' ...' if len(missing) > 10 else ''})"
-            )
-        finally:
-            watcher.close()
+            transport.wait_alive(session, fleet, role, ids, timeout_s, check, poll_s=0.1)
+        except TransportError as exc:
+            raise LaunchError(str(exc)) from exc
     finally:
         try:
             session.close()

@@ -213,3 +213,19 @@ def test_command_broadcast_collects_acks_and_retries(session, fleet):
             thread.join()
     assert acks[1].ok and not acks[2].ok and acks[2].reason == "not ready"
     assert 3 not in acks
+
+
+def test_wait_alive_returns_on_the_tokens_and_names_the_missing(session, fleet):
+    token = transport.declare_alive(session, fleet, "agent", 1)
+    try:
+        transport.wait_alive(session, fleet, "agent", {"1"}, 5.0)
+        with pytest.raises(TransportError, match=r"agent: 1 not alive after 0.3 s \(1 up; missing 2\)"):
+            transport.wait_alive(session, fleet, "agent", {"1", "2"}, 0.3)
+
+        def dead() -> None:
+            raise RuntimeError("child exited")
+
+        with pytest.raises(RuntimeError, match="child exited"):
+            transport.wait_alive(session, fleet, "agent", {"1", "2"}, 5.0, dead)
+    finally:
+        token.undeclare()

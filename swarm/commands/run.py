@@ -23,7 +23,7 @@ from pathlib import Path
 
 from swarm import process
 from swarm.commands.progress import Progress
-from swarm.errors import LaunchError, SwarmError
+from swarm.errors import LaunchError, SwarmError, TransportError
 from swarm.mavlink.conventions import DEFAULT_AGENT_PORT_BASE, DEFAULT_PLANT_PORT_BASE
 from swarm.net import keys, transport
 from swarm.recording.report import convergence_failure
@@ -174,23 +174,18 @@ class _Run:
 
     def _wait_alive(self, session, role: str, ids: set[str] | None, timeout_s: float) -> None:
         """Wait for the liveliness tokens of `ids` (None: any process of the role)."""
-        watcher = transport.LivelinessWatcher(session, self.plan.fleet, role)
+
+        def check() -> None:
+            if self.stop_requested.is_set():
+                raise LaunchError(self.reason or "interrupted")
+            dead = self._dead_child()
+            if dead is not None:
+                raise LaunchError(self._death_message(dead))
+
         try:
-            deadline = time.monotonic() + timeout_s
-            while time.monotonic() < deadline:
-                up = watcher.alive()
-                if (ids is None and up) or (ids is not None and ids <= up):
-                    return
-                if self.stop_requested.is_set():
-                    raise LaunchError(self.reason or "interrupted")
-                dead = self._dead_child()
-                if dead is not None:
-                    raise LaunchError(self._death_message(dead))
-                time.sleep(0.05)
-            missing = sorted((ids or {"?"}) - watcher.alive())
-            raise LaunchError(f"{role} {', '.join(missing)} not alive after {timeout_s:g} s")
-        finally:
-            watcher.close()
+            transport.wait_alive(session, self.plan.fleet, role, ids, timeout_s, check)
+        except TransportError as exc:
+            raise LaunchError(str(exc)) from exc
 
     def _wait_serving(self, viewer: Child, timeout_s: float) -> str:
         """Wait for `swarm view` to say it serves: its log line, not a liveliness token (it

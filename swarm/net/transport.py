@@ -60,6 +60,7 @@ __all__ = [
     "CommandListener",
     "declare_alive",
     "LivelinessWatcher",
+    "wait_alive",
     "AGENT_LEASE_MS",
     "MAX_FUTURE_STAMP_NS",
 ]
@@ -571,3 +572,35 @@ class LivelinessWatcher(_Declared):
             out = list(self._events)
             self._events.clear()
             return out
+
+
+def wait_alive(
+    session: zenoh.Session,
+    fleet: str,
+    role: str,
+    ids: set[str] | None,
+    timeout_s: float,
+    check: Callable[[], None] = lambda: None,
+    *,
+    poll_s: float = 0.05,
+) -> None:
+    """Block until the liveliness tokens of `ids` of `role` are all up (None: any one of them).
+
+    `check` runs between polls and may raise to end the wait (a child process died, the user
+    interrupted). After timeout_s a TransportError names the missing ids (the first ten).
+    """
+    with LivelinessWatcher(session, fleet, role) as watcher:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            up = watcher.alive()
+            if (ids is None and up) or (ids is not None and ids <= up):
+                return
+            check()
+            time.sleep(poll_s)
+        up = watcher.alive()
+    missing = sorted((ids or {"?"}) - up, key=lambda x: (len(x), x))
+    more = " ..." if len(missing) > 10 else ""
+    raise TransportError(
+        f"{role}: {len(missing)} not alive after {timeout_s:g} s"
+        f" ({len(up)} up; missing {', '.join(missing[:10])}{more})"
+    )
