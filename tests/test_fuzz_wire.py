@@ -271,9 +271,13 @@ def test_receivers_count_and_drop_a_mutation_spray(fleet):
         assert total[keys.fleet_cmd(fleet)] == 25 and total[keys.agent_config(fleet, 1)] == 25
 
         def counted():
+            # Every receiver counts what it decodes when its reader drains it (no callback
+            # threads): caches on poll(), inboxes and the command listener on drain().
             states.poll()
             status.poll()
             commands.drain()
+            for inbox in (acks, design, truth):
+                inbox.drain()
             return all(c.total >= n for c, n in expected.items())
 
         try:
