@@ -41,7 +41,7 @@ from agent_proc.lifecycle import OFFBOARD_PHASES, Phase
 from agent_proc.lockstep_loop import LockstepLoop
 from swarm.clock import NS_PER_S, Clock, WallClock
 from swarm.errors import SwarmError, VehicleError, WireError
-from swarm.formation import control
+from swarm.formation import control, phase_law
 from swarm.mavlink.link import VehicleLink, VehicleState
 from swarm.messages import (
     AgentConfig,
@@ -185,7 +185,7 @@ class Agent(FleetCommands, LockstepLoop):
         except WireError as exc:
             self.counter.count("AgentConfig", str(exc))
             return ConfigAck(agent_id=self.me, config_id=None, ok=False, reason=str(exc))
-        reason = control.check_config(cfg, fleet=self.fleet, agent_id=self.me)
+        reason = control.check_config(cfg, fleet=self.fleet, agent_id=self.me) or self._update_problem(cfg)
         if reason:
             _log.warning("refused configuration %s: %s", cfg.config_id, reason)
             return ConfigAck(agent_id=self.me, config_id=cfg.config_id, ok=False, reason=reason)
@@ -193,13 +193,22 @@ class Agent(FleetCommands, LockstepLoop):
             self._pending_config = cfg
         return ConfigAck(agent_id=self.me, config_id=cfg.config_id, ok=True)
 
+    def _update_problem(self, cfg: AgentConfig) -> str:
+        """In a mission only phases that switch more than two control periods from now may
+        change (phase_law.update_problem): a late phase would switch this agent alone."""
+        t0 = self.t0_ns if self.t0_ns is not None else self.pending_t0_ns
+        with self._config_lock:
+            current = self._pending_config or self.config
+        mission_s = (self.clock.now_ns() - t0) / NS_PER_S if t0 is not None else None
+        return phase_law.update_problem(current, cfg, mission_s, 2.0 / cfg.rate_hz)
+
     def _apply_pending_config(self) -> None:
         with self._config_lock:
             cfg, self._pending_config = self._pending_config, None
         if cfg is None:
             return
         self.config = cfg
-        self.states.follow(control.neighbours_of(cfg))
+        self.states.follow(phase_law.all_neighbours(cfg))
         if not self.opts.lockstep:  # a lockstep plant sends every step's telemetry by design
             self._stream_for_control(cfg.rate_hz)
         self.config_pub.put(cfg)
@@ -365,7 +374,7 @@ class Agent(FleetCommands, LockstepLoop):
             self._await_neighbours(cfg, self.clock.now_ns())
             neighbours = self.states.neighbour_states()
             alive = self.liveliness.alive()
-        not_alive = [n for n in control.neighbours_of(cfg) if str(n) not in alive]
+        not_alive = [n for n in phase_law.all_neighbours(cfg) if str(n) not in alive]
         control_ns = self.clock.now_ns()
         out = control.compute_command(
             cfg,
@@ -412,6 +421,7 @@ class Agent(FleetCommands, LockstepLoop):
                 deadline_missed=deadline_missed,
             ),
             command_clipped=out.clipped,
+            phase=out.phase,
         )
         self.control_pub.put(report)
 

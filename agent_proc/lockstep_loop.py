@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 from swarm.clock import NS_PER_S, SIM_EPOCH_NS
 from swarm.errors import VehicleError
-from swarm.formation import control
+from swarm.formation import phase_law
 from swarm.messages import AgentConfig
 
 if TYPE_CHECKING:
@@ -90,7 +90,7 @@ class LockstepLoop:
         period = self.period_ns()
         deadline = time.monotonic() + self.opts.lockstep_timeout_s
         delay = 0.0002
-        wanted = control.neighbours_of(cfg)
+        wanted = phase_law.all_neighbours(cfg)
         while not self.stop.is_set():
             states = self.states.neighbour_states()
             alive = self.liveliness.alive()

@@ -30,6 +30,8 @@ __all__ = [
     "ControlReport",
     "AgentStatus",
     "ConfigEdge",
+    "PhaseEdge",
+    "ConfigPhase",
     "AgentConfig",
     "ConfigAck",
     "FleetCommand",
@@ -176,6 +178,7 @@ class ControlReport(_Msg, kw_only=True):
     stale_neighbours: list[int] = []
     timing: LoopTiming
     command_clipped: bool = False  # the law's output exceeded config.max_speed_m_s and was scaled down
+    phase: int = 0  # the mission phase this tick flew (0: the base configuration, ConfigPhase.phase)
 
 
 
@@ -226,6 +229,39 @@ class ConfigEdge(_Msg, kw_only=True):
     mu: MuComponents  # this agent's own value: mu_k if it is the tail, mu_tilde_k if the head
 
 
+class PhaseEdge(_Msg, kw_only=True):
+    """One of the agent's incident edges in a phase; z_*: the morph's ends, formation frame."""
+
+    edge: int
+    tail: AgentId
+    head: AgentId
+    d_star_m: Annotated[float, msgspec.Meta(gt=0)]  # after the morph (scale 1)
+    mu: MuComponents  # this agent's share of the phase's design (at d_star_m)
+    z_from_m: Vec = []  # morph: z_k = p_tail - p_head of the shape at the switch (scaled), m
+    z_to_m: Vec = []  # morph: z_k of the phase's shape, m
+
+
+class ConfigPhase(_Msg, kw_only=True):
+    """A mission phase as one agent flies it (swarm/formation/phases.py): from t0 + at_s on the
+    mission grid; scale S(t) = scale_base * (1 + s(t - scaling_origin_s)); during a morph
+    (morph_s > 0) the shape moves from z_from to z_to and the agent solves its own share of the
+    morph's feed-forward from r_from/r_to (its offset from the centroid), velocity and angular
+    velocity."""
+
+    phase: Annotated[int, msgspec.Meta(ge=1)]
+    at_s: Annotated[float, msgspec.Meta(ge=0)]
+    morph_s: Annotated[float, msgspec.Meta(ge=0)] = 0.0
+    edges: list[PhaseEdge]
+    gain: Annotated[float, msgspec.Meta(gt=0)]
+    scaling: ScalingSpec = msgspec.field(default_factory=ScalingNone)
+    scaling_origin_s: float = 0.0
+    scale_base: Annotated[float, msgspec.Meta(gt=0)] = 1.0
+    velocity: Vec = []  # the phase's centroid velocity (formation frame), m/s
+    angular_velocity: float | Vec = 0.0  # rad/s: 2D scalar, 3D [wx, wy, wz]
+    r_from_m: Vec = []  # morph: this agent's offset from the centroid at the switch, m
+    r_to_m: Vec = []  # morph: ... in the phase's shape, m
+
+
 class AgentConfig(_Msg, kw_only=True):
     """What the ground station uploads to one agent: only its own share."""
 
@@ -246,6 +282,7 @@ class AgentConfig(_Msg, kw_only=True):
     # and d(t), mu(t) taken there): half a period centres the zero-order hold the vehicle flies.
     hold_lead_s: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.0
     max_speed_m_s: Annotated[float, msgspec.Meta(gt=0)] = 20.0
+    phases: list[ConfigPhase] = []  # later phases of the mission, by at_s (none: one phase)
 
 
 class ConfigAck(_Msg, kw_only=True):

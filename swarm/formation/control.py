@@ -39,10 +39,11 @@ import numpy as np
 
 from swarm import geo
 from swarm.errors import DesignError, ScalingError
-from swarm.formation import law, scaling
+from swarm.formation import law, phase_law, scaling
 from swarm.messages import (
     AgentConfig,
     AgentState,
+    ConfigPhase,
     ControlReport,
     EdgeReport,
     NeighbourInput,
@@ -92,6 +93,7 @@ class ControlOutput:
     data_age_s: float = 0.0  # oldest input's age at the control instant (before extrapolation)
     clipped: bool = False
     law_body_m_s: np.ndarray | None = None  # the law's output before clipping (None if holding)
+    phase: int = 0  # the mission phase of the tick (phase_law.phase_of; 0 = the base)
 
 
 def body_from_ned(v_ned: np.ndarray, yaw_rad: float) -> np.ndarray:
@@ -147,10 +149,10 @@ def state_problem(state: AgentState) -> str:
     return ""
 
 
-def neighbours_of(config: AgentConfig) -> list[int]:
-    """The agent's neighbours, in the order of its edges (each once)."""
+def neighbours_of(config: AgentConfig, phase: ConfigPhase | None = None) -> list[int]:
+    """The agent's neighbours in a phase (default the base), in the order of its edges (each once)."""
     out: list[int] = []
-    for e in config.edges:
+    for e in phase_law.phase_edges(config, phase):
         other = e.head if e.tail == config.agent_id else e.tail
         if other not in out:
             out.append(other)
@@ -209,6 +211,8 @@ def compute_command(
     """
     t_s = (control_ns - t0_ns) / 1e9
     me = config.agent_id
+    phase = phase_law.phase_of(config, control_ns - t0_ns)
+    share = phase_law.phase_edges(config, phase)
     timeout_s = config.neighbour_timeout_s
     reasons = [hold_reason] if hold_reason else []
     own_age = extrapolated_age_s(own, control_ns)
@@ -221,7 +225,7 @@ def compute_command(
     stale: list[int] = []
     inputs: list[NeighbourInput] = []
     dead = set(not_alive)
-    for other in neighbours_of(config):
+    for other in neighbours_of(config, phase):
         state = neighbours.get(other)
         if state is not None:
             inputs.append(NeighbourInput(agent_id=other, seq=state.seq, stamp_ns=state.stamp_ns))
@@ -248,6 +252,7 @@ def compute_command(
         own_input=own_input,
         neighbour_inputs=inputs,
         data_age_s=max(ages),
+        phase=phase.phase if phase is not None else 0,
     )
     if reasons:
         return ControlOutput(
@@ -262,28 +267,23 @@ def compute_command(
     lead_ns = round(config.hold_lead_s * 1e9) if config.extrapolate else 0
     at_ns = control_ns + lead_ns
     t_law = t_s + lead_ns / 1e9
-    s = float(scaling.s_of_t(config.scaling, t_law))
-    ds = float(scaling.ds_of_t(config.scaling, t_law))
-    f_rot = scaling.rotation_factor(config.scaling, t_law, config.scale_compensated_rotation)
     dims = config.dims
-    deg = len(config.edges)
+    deg = len(share)
     z_body = np.empty((deg, dims))
     role = np.empty(deg)
-    d = np.empty(deg)
-    mu = np.empty(deg)
-    for row, e in enumerate(config.edges):
+    for row, e in enumerate(share):
         tail = own if e.tail == me else neighbours[e.tail]
         head = own if e.head == me else neighbours[e.head]
         z_ned = relative_ned_m(tail, head, at_ns, config.extrapolate)
         z_body[row] = body_from_ned(z_ned, own.yaw_rad)[:dims]
         role[row] = law.TAIL if e.tail == me else law.HEAD
-        d[row] = (1.0 + s) * e.d_star_m
-        mu[row] = float(law.mu_at(e.mu.translation, e.mu.rotation, e.mu.scaling, ds, f_rot))
     try:
-        u = law.agent_velocity(z_body, role, d, mu, config.gain)
+        d, mu = phase_law.law_terms(config, phase, t_law)
+        gain = config.gain if phase is None else phase.gain
+        u = law.agent_velocity(z_body, role, d, mu, gain)
         if not np.all(np.isfinite(u)):
             raise DesignError(f"non-finite velocity {u.tolist()}")
-    except DesignError as exc:
+    except (DesignError, np.linalg.LinAlgError) as exc:
         return ControlOutput(
             command_body_m_s=hold_command(config, own, control_ns),
             holding=True,
@@ -302,7 +302,7 @@ def compute_command(
             error_m=float(measured[row] - d[row]),
             mu=float(mu[row]),
         )
-        for row, e in enumerate(config.edges)
+        for row, e in enumerate(share)
     ]
     speed = float(np.linalg.norm(u))
     clipped = speed > config.max_speed_m_s
@@ -374,7 +374,7 @@ def check_config(config: AgentConfig, *, fleet: str, agent_id: int) -> str:
             scaling.validate(spec, VALIDATION_HORIZON_S)
         except ScalingError as exc:
             return f"scaling: {exc}"
-    return ""
+    return phase_law.check_phases(config)
 
 
 def replay_command(

@@ -13,9 +13,17 @@ import numpy as np
 
 from swarm.formation.design import Design
 from swarm.formation.scenario import Scenario, takeoff_altitudes_m
-from swarm.messages import AgentConfig, ConfigEdge, DesignEdge, DesignRecord, MuComponents
+from swarm.messages import (
+    AgentConfig,
+    ConfigEdge,
+    ConfigPhase,
+    DesignEdge,
+    DesignRecord,
+    MuComponents,
+    PhaseEdge,
+)
 
-__all__ = ["make_design_record", "make_agent_configs", "omega_to_wire"]
+__all__ = ["make_design_record", "make_agent_configs", "omega_to_wire", "phase_shares"]
 
 
 def omega_to_wire(omega: float | np.ndarray) -> float | list[float]:
@@ -75,6 +83,7 @@ def make_agent_configs(
     """agent id (1-based) -> its AgentConfig, with only its incident edges, in edge-id order."""
     d_star = scenario.desired_distances_m
     altitude_m = takeoff_altitudes_m(scenario)
+    phases = phase_shares(scenario, design) if scenario.phases else {}
     shares: dict[int, list[ConfigEdge]] = {i + 1: [] for i in range(scenario.n_agents)}
     for k, (tail, head) in enumerate(scenario.edges.tolist()):
         for agent, tail_side in ((tail, True), (head, False)):
@@ -101,6 +110,45 @@ def make_agent_configs(
             neighbour_timeout_s=scenario.neighbour_timeout_s,
             hold_lead_s=scenario.effective_hold_lead / scenario.rate_hz,
             altitude_m=float(altitude_m[agent_id - 1]),
+            phases=phases.get(agent_id, []),
         )
         for agent_id, edges in shares.items()
     }
+
+
+def _vec(x: np.ndarray) -> list[float]:
+    return [float(v) for v in np.asarray(x, dtype=float)]
+
+
+def phase_shares(scenario: Scenario, design: Design) -> dict[int, list[ConfigPhase]]:
+    """agent id -> its share of every phase after the base (swarm.formation.phases): its
+    incident edges of the phase with its own side of the phase's design, and for a morph the
+    ends of its edges' relative vectors and of its own offset from the centroid."""
+    from swarm.formation.phases import design_phases
+
+    designs = design_phases(scenario, design)
+    out: dict[int, list[ConfigPhase]] = {i + 1: [] for i in range(scenario.n_agents)}
+    for phase, pdesign in zip(scenario.phases, designs[1:], strict=True):
+        d_star = phase.desired_distances_m
+        b = phase.positions_m
+        a = phase.from_positions_m
+        own: dict[int, list[PhaseEdge]] = {i: [] for i in out}
+        for k, (tail, head) in enumerate(phase.edges.tolist()):
+            for agent, tail_side in ((tail, True), (head, False)):
+                own[agent + 1].append(PhaseEdge(
+                    edge=k + 1, tail=tail + 1, head=head + 1, d_star_m=float(d_star[k]),
+                    mu=_mu(pdesign, k, tail_side),
+                    z_from_m=_vec(a[tail] - a[head]) if a is not None else [],
+                    z_to_m=_vec(b[tail] - b[head]) if a is not None else [],
+                ))
+        centre = b.mean(axis=0)
+        for agent, edges in own.items():
+            out[agent].append(ConfigPhase(
+                phase=phase.index, at_s=phase.at_s, morph_s=phase.morph_s, edges=edges,
+                gain=phase.gain, scaling=phase.scaling, scaling_origin_s=phase.scaling_origin_s,
+                scale_base=phase.scale_base, velocity=_vec(phase.velocity_m_s),
+                angular_velocity=omega_to_wire(phase.angular_velocity_rad_s),
+                r_from_m=_vec(a[agent - 1] - a.mean(axis=0)) if a is not None else [],
+                r_to_m=_vec(b[agent - 1] - centre) if a is not None else [],
+            ))
+    return out

@@ -109,6 +109,7 @@ class _File(_Section):
     parameters: _Parameters = msgspec.field(default_factory=_Parameters)
     initial: _Initial = msgspec.field(default_factory=_Initial)
     agents: _Agents = msgspec.field(default_factory=_Agents)
+    phases: list[dict[str, Any]] = []  # validated by swarm.formation.phases
 
 
 AUTOPILOTS = ("px4", "ardupilot")
@@ -154,6 +155,7 @@ class Scenario:
     loop_gain: float = 0.0  # T c lambda_max: the sampled loop's fastest mode (fastest_mode)
     source_toml: str = ""
     path: Path | None = None
+    phases: tuple[Any, ...] = ()  # swarm.formation.phases.Phase, after the base (t = 0)
 
     @property
     def effective_hold_lead(self) -> float:
@@ -415,7 +417,7 @@ def _validate(file: _File, text: str, path: Path | None) -> Scenario:
             f" {lam:.3g}), unstable at 2; raise agents.rate_hz above"
             f" {gain * lam / LOOP_GAIN_LIMIT:.0f} Hz or lower the gain"
         )
-    return Scenario(
+    scenario = Scenario(
         name=file.name,
         description=file.description,
         duration_s=duration_s,
@@ -439,6 +441,11 @@ def _validate(file: _File, text: str, path: Path | None) -> Scenario:
         source_toml=text,
         path=path,
     )
+    if file.phases:
+        from swarm.formation.phases import attach_phases
+
+        scenario = attach_phases(scenario, file.phases)
+    return scenario
 
 
 LOOP_GAIN_LIMIT = 1.8  # T c lambda_max: 2 is the sampled gradient loop's stability limit

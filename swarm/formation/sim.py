@@ -48,7 +48,12 @@ class SimResult:
     velocities_m_s: np.ndarray
 
     def desired_distances_m(self) -> np.ndarray:
-        """d_k(t) = (1 + s(t)) d_k*, (T, E)."""
+        """d_k(t) = (1 + s(t)) d_k*, (T, E) (a phased mission: the pairs' distances in the
+        desired shape of each instant, swarm.formation.phases)."""
+        if self.scenario.phases:
+            from swarm.formation.phases import desired_distances_m
+
+            return desired_distances_m(self.scenario, self.scenario.edges, self.times_s)
         scale = np.asarray(scale_of_t(self.scenario.scaling, self.times_s), dtype=float)
         return scale.reshape(-1, 1) * self.scenario.desired_distances_m[None, :]
 
@@ -66,6 +71,10 @@ class SimResult:
 
 def _controller(scenario: Scenario, design: Design) -> Callable[[float, np.ndarray], np.ndarray]:
     """u(t, p): the law with the scenario's d(t) and the design's mu(t)."""
+    if scenario.phases:
+        from swarm.formation.phases import phased_controller
+
+        return phased_controller(scenario, design)
     d_star = scenario.desired_distances_m
     edges, gain = scenario.edges, scenario.gain
 
