@@ -24,6 +24,7 @@ _HELP = {
     "land": "land every agent",
     "monitor": "live table of agents, edges and formation (plain lines when not a TTY)",
     "run": "upload, takeoff, start, monitor for the duration, stop",
+    "phase": "upload a new mission phase (FILE) to a fleet in flight, acked before its switch",
 }
 
 _EPILOG = f"""
@@ -93,7 +94,12 @@ def build_parser() -> argparse.ArgumentParser:
             name, help=_HELP[name], description=_HELP[name], epilog=_EPILOG,
             formatter_class=argparse.RawDescriptionHelpFormatter,
         )
-        if name in SCENARIO_REQUIRED:
+        if name == "phase":
+            p.add_argument("phase_file", type=Path, metavar="FILE", help="the phase: at_s, morph_s, [motion], [scaling], [formation]")
+            p.add_argument("--at", type=float, default=None, metavar="S", help="switch instant, mission seconds (default: at_s in FILE)")
+            p.add_argument("--margin", type=float, default=1.0, metavar="S", help="refuse unless the switch is more than S ahead (default 1)")
+            p.add_argument("--scenario", type=Path, default=None, help="the mission, when no ground station serves it")
+        elif name in SCENARIO_REQUIRED:
             p.add_argument("scenario", type=Path, metavar="SCENARIO", help="scenario TOML file")
         else:
             p.add_argument(
@@ -127,6 +133,9 @@ def _options(args: argparse.Namespace) -> GroundOptions:
         land=args.land,
         zenoh=transport.ZenohOptions.from_args(args),
         lockstep=args.lockstep,
+        phase_file=getattr(args, "phase_file", None),
+        at_s=getattr(args, "at", None),
+        margin_s=getattr(args, "margin", 1.0),
     )
 
 

@@ -31,6 +31,7 @@ from typing import IO
 
 from ground_station.mission import Mission, prepare_mission
 from ground_station.monitor import Monitor, Screen
+from ground_station.phase_upload import upload_phase
 from ground_station.rejoin import Rejoiner
 from ground_station.results import (
     EXIT_AGENTS,
@@ -52,6 +53,7 @@ from ground_station.station import (
 from swarm.clock import NS_PER_S, SIM_EPOCH_NS
 from swarm.messages import AgentConfig
 from swarm.net import keys
+from swarm.net.mission import MissionService
 from swarm.net.transport import ZenohOptions
 
 __all__ = [
@@ -67,7 +69,7 @@ __all__ = [
     "EXIT_INTERRUPTED",
 ]
 
-COMMANDS = ("upload", "takeoff", "start", "hold", "resume", "stop", "land", "monitor", "run")
+COMMANDS = ("upload", "takeoff", "start", "hold", "resume", "stop", "land", "monitor", "run", "phase")
 SCENARIO_REQUIRED = frozenset({"upload", "start", "run"})
 EXIT_INTERRUPTED = 130
 _UNCONFIGURED = frozenset({"starting", "connecting", "waiting_config"})
@@ -88,6 +90,9 @@ class GroundOptions:
     land: bool = False
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
     lockstep: bool = False  # sim time from the plant's clock key; the schedule sent up front
+    phase_file: Path | None = None  # phase: the phase to upload (ground_station.phase_upload)
+    at_s: float | None = None  # phase: its switch instant (mission time)
+    margin_s: float = 1.0  # phase: refused unless the switch is this far ahead
 
 
 class Interrupted(GroundError):
@@ -321,7 +326,7 @@ def run(
     io = _Out(out or sys.stdout, err or sys.stderr)
     if opts.command not in COMMANDS:
         raise GroundError(f"unknown command {opts.command!r}")
-    if mission is None and opts.scenario is not None:
+    if mission is None and opts.scenario is not None and opts.command != "phase":
         # Validate and design before any session opens: a bad scenario sends nothing.
         mission = prepare_mission(opts.scenario, opts.fleet)
     if opts.command in SCENARIO_REQUIRED and mission is None:
@@ -378,7 +383,10 @@ def _dispatch(station: GroundStation, opts: GroundOptions, mission: Mission | No
             return _monitor(station, opts, mission, io)
         case "run":
             assert mission is not None
-            return _run_mission(station, opts, mission, io)
+            with MissionService(station.session, station.fleet, mission.record):
+                return _run_mission(station, opts, mission, io)
+        case "phase":
+            return upload_phase(station, opts, io)
     return _fleet_command(station, opts, mission, io)
 
 

@@ -38,6 +38,7 @@ __all__ = [
     "agent_all",
     "fleet_cmd",
     "ground_design",
+    "ground_mission",
     "ground_all",
     "plant_truth",
     "plant_all",
@@ -120,6 +121,11 @@ def fleet_cmd(fleet: str) -> str:
 
 def ground_design(fleet: str) -> str:
     return f"{fleet_root(fleet)}/ground/design"
+
+
+def ground_mission(fleet: str) -> str:
+    """Queryable of a running ground station: the mission it flies (the newest DesignRecord)."""
+    return f"{fleet_root(fleet)}/ground/mission"
 
 
 def plant_truth(fleet: str) -> str:

@@ -27,6 +27,7 @@ import numpy as np
 
 from swarm.formation import scaling
 from swarm.messages import DesignRecord
+from swarm.recording.phase_report import desired_for_pairs, mission_of, phase_lines, phase_section
 from swarm.recording.rundata import RunData, load_run
 from swarm.recording.timing import lockstep_summary
 
@@ -91,6 +92,9 @@ def edge_geometry(run: RunData) -> Geometry | None:
     lengths = np.linalg.norm(z, axis=2)
     scale = np.asarray(scaling.scale_of_t(design.scaling, t), dtype=float).reshape(t.shape)
     desired = scale[:, None] * d_star[None, :]
+    if (mission := mission_of(design, run.warnings)) is not None:  # phases: the shape of each instant
+        desired = desired_for_pairs(mission, mission.edges[:, 0], mission.edges[:, 1], t)
+        scale = np.sum(desired * d_star, axis=1) / float(np.sum(d_star**2))
     half = t[0] + (t[-1] - t[0]) / 2.0
     return Geometry(
         t=t,
@@ -445,6 +449,7 @@ def build_report(
     n_agents = len(design.positions) if design is not None else len(run.ids) or len(run.loops)
     messages = _messages(run)
     recorder = run.metadata.get("recorder_summary")
+    mission = mission_of(design) if geo is not None else None
     return _jsonable(
         {
             "scenario": name,
@@ -455,6 +460,7 @@ def build_report(
             "t0_ns": run.t0_ns,
             "truth_frames": int(run.truth_t.size),
             "formation": formation,
+            "phases": phase_section(run, mission) if mission is not None else None,
             "loop": _loop(run),
             "messages": messages,
             "messages_total": {
@@ -548,6 +554,8 @@ def format_report(rep: dict[str, Any]) -> str:
             f"  scale ({s['kind']}): design {_fmt(s['design_min'])}..{_fmt(s['design_max'])},"
             f" max |measured - design| {_fmt(s['steady_state_max_abs_error'])}",
         ]
+    if rep.get("phases"):
+        lines += phase_lines(rep["phases"])
     loop = rep["loop"]
     if loop["agents_reporting"]:
         lat, age = loop["latency_ms"], loop["data_age_ms"]

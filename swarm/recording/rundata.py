@@ -90,6 +90,7 @@ class ControlHead(msgspec.Struct):
     neighbours: list[_Nb] = []
     timing: _Timing = msgspec.field(default_factory=_Timing)
     holding: bool = False
+    phase: int = 0
 
 
 _head_dec = msgspec.json.Decoder(_Head)
@@ -122,6 +123,8 @@ class RunData:
     truth_stamp_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     truth_pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))
     loops: dict[int, AgentLoop] = field(default_factory=dict)
+    # agent -> mission phase -> stamp_ns of its first control tick in that phase
+    phase_ticks: dict[int, dict[int, int]] = field(default_factory=dict)
     state_latency_ns: list[int] = field(default_factory=list)
     counts: dict[str, int] = field(default_factory=dict)
     undecodable: dict[str, int] = field(default_factory=dict)
@@ -217,6 +220,9 @@ def _add_control(run: RunData, c: ControlHead) -> None:
     loop.missed.append(c.timing.deadline_missed)
     for nb in c.neighbours:
         loop.neighbour_age_s.append((c.stamp_ns - nb.stamp_ns) / 1e9)
+    first = run.phase_ticks.setdefault(c.agent_id, {})
+    if c.t_s is not None and (c.phase not in first or c.stamp_ns < first[c.phase]):
+        first[c.phase] = c.stamp_ns
 
 
 def _stack_truth(run: RunData, frames: list[TruthFrame]) -> None:
