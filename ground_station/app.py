@@ -383,7 +383,8 @@ def _dispatch(station: GroundStation, opts: GroundOptions, mission: Mission | No
             return _monitor(station, opts, mission, io)
         case "run":
             assert mission is not None
-            with MissionService(station.session, station.fleet, mission.record):
+            adopt = lambda record: setattr(station, "design", record)  # noqa: E731 (a phase upload's)
+            with MissionService(station.session, station.fleet, mission.record, on_newer=adopt):
                 return _run_mission(station, opts, mission, io)
         case "phase":
             return upload_phase(station, opts, io)

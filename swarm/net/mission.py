@@ -2,12 +2,14 @@
 
 MissionService (in `swarm-ground run`): a queryable on swarm/<fleet>/ground/mission answering the
 newest DesignRecord, its own or a newer one published on ground/design (by a phase upload), so
-the next phase is designed on top of every phase already uploaded. query_mission asks for it.
+the next phase is designed on top of every phase already uploaded; on_newer lets the ground
+station adopt it (its monitor re-publishes the design when a listener joins). query_mission asks for it.
 """
 
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from typing import Any
 
 import zenoh
@@ -22,8 +24,12 @@ __all__ = ["MissionService", "query_mission"]
 class MissionService:
     """Serve the newest DesignRecord of `fleet` (a context manager; close() undeclares)."""
 
-    def __init__(self, session: Any, fleet: str, record: DesignRecord) -> None:
+    def __init__(
+        self, session: Any, fleet: str, record: DesignRecord,
+        on_newer: Callable[[DesignRecord], None] | None = None,
+    ) -> None:
         self.fleet = fleet
+        self._on_newer = on_newer
         self._record = record
         self._lock = threading.Lock()
         self._sub = session.declare_subscriber(keys.ground_design(fleet), self._on_design)
@@ -42,8 +48,13 @@ class MissionService:
         except WireError:
             return
         with self._lock:
-            if record.fleet == self.fleet and record.stamp_ns >= self._record.stamp_ns:
+            # A phase upload appends to the mission's text (stamps may be wall or sim time).
+            mine = self._record.scenario_toml
+            newer = record.fleet == self.fleet and record.scenario_toml != mine and record.scenario_toml.startswith(mine)
+            if newer:
                 self._record = record
+        if newer and self._on_newer is not None:
+            self._on_newer(record)
 
     def _on_query(self, query: zenoh.Query) -> None:
         query.reply(keys.ground_mission(self.fleet), encode(self.record))

@@ -4,7 +4,8 @@ A phased mission's design record carries its scenario text with every [[phases]]
 phases uploaded in flight too: the newest record is the mission). From it:
 - desired distances of any pair at every truth sample (the desired shape of the instant:
   scaled, morphing), which the report's whole-run formation metrics use;
-- per phase: the steady-state max |e| over the last half of the phase (its own edges), the max
+- per phase: the steady-state max |e| over the last half of the phase (its own edges; after
+  its morph if the morph runs longer than the first half), the max
   |e| during its morph, at its switch (+-0.5 s), the centroid speed and rotation rate measured
   over the last half against the phase's design, and on which control tick every agent switched.
 """
@@ -89,7 +90,7 @@ def phase_section(run: RunData, scenario: Any) -> dict[str, Any]:
         if not t.size or np.any(tails < 0) or np.any(heads < 0):
             continue
         inside = (t >= ph.at_s) & (t < end)
-        half = ph.at_s + (end - ph.at_s) / 2.0
+        half = max(ph.at_s + (end - ph.at_s) / 2.0, ph.morph_end_s)  # the last half, after any morph
         steady = inside & (t >= half)
         z = run.truth_pos[:, tails, :] - run.truth_pos[:, heads, :]
         lengths = np.linalg.norm(z, axis=2)
@@ -128,7 +129,8 @@ def phase_section(run: RunData, scenario: Any) -> dict[str, Any]:
             "phase": ph.index, "at_s": ph.at_s,
             "first_tick_t_s": {str(a): (ns - t0) / 1e9 if t0 is not None else None for a, ns in sorted(firsts.items())},
             "agents": len(firsts),
-            "same_tick": len(firsts) == len(scenario.positions_m) and len(set(firsts.values())) == 1,
+            "same_tick": (len(firsts) == len(scenario.positions_m) and len(set(firsts.values())) == 1)
+            if run.phase_ticks else None,
         })
     return {"phases": rows, "switches": switches}
 
@@ -151,6 +153,9 @@ def phase_lines(section: dict[str, Any]) -> list[str]:
         )
     for s in section["switches"]:
         ticks = sorted(set(s["first_tick_t_s"].values()), key=lambda x: (x is None, x))
+        if s["same_tick"] is None:
+            lines.append(f"  switch to phase {s['phase']} at {s['at_s']:g} s: no control reports")
+            continue
         lines.append(
             f"  switch to phase {s['phase']} at {s['at_s']:g} s: {s['agents']} agents,"
             f" first ticks {ticks} -> {'same tick' if s['same_tick'] else 'NOT the same tick'}"

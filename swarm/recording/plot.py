@@ -138,6 +138,33 @@ def _timing(ax, run: RunData) -> None:
     ax.grid(True, alpha=0.3)
 
 
+def _phase_marks(axes: list, run: RunData, geo: Geometry | None) -> None:
+    """Phased missions: a vertical line at every switch, the morphs shaded, and on the error
+    axis each phase's steady-state max |e|, speed and rotation rate (report.json "phases")."""
+    from swarm.recording.phase_report import mission_of, phase_section
+
+    mission = mission_of(run.design) if geo is not None else None
+    if mission is None:
+        return
+    section = phase_section(run, mission)
+    for ax in axes:
+        for p in section["phases"]:
+            if p["phase"]:
+                ax.axvline(p["at_s"], color="k", ls="--", lw=0.9, alpha=0.7)
+            if p["morph_s"]:
+                ax.axvspan(p["at_s"], p["at_s"] + p["morph_s"], color="orange", alpha=0.12)
+    ax = axes[-1]
+    for p in section["phases"]:
+        e = p.get("steady_state_max_abs_error_m")
+        v = (p.get("centroid_speed_m_s") or {}).get("measured")
+        w = (p.get("angular_velocity_rad_s") or {}).get("measured")
+        text = f"phase {p['phase']}\n|e| {e:.2g} m" if e is not None else f"phase {p['phase']}"
+        if v is not None and w is not None:
+            text += f"\n{v:.3g} m/s\n{w:.3g} rad/s"
+        ax.text(p["at_s"], 0.98, " " + text.replace("\n", "\n "), transform=ax.get_xaxis_transform(),
+                va="top", ha="left", fontsize=7)
+
+
 def plot_run(mcap_path: str | Path, png_path: str | Path, *, run: RunData | None = None) -> Path:
     """Write the run's figure to png_path (returns it)."""
     import matplotlib
@@ -153,6 +180,7 @@ def plot_run(mcap_path: str | Path, png_path: str | Path, *, run: RunData | None
         _distances(axes[0, 1], run, geo)
         _errors(axes[1, 0], run, geo)
         _timing(axes[1, 1], run)
+        _phase_marks([axes[0, 1], axes[1, 0]], run, geo)
         name = run.design.scenario if run.design is not None else Path(mcap_path).name
         fig.suptitle(f"{name}: {len(run.ids)} agents")
         fig.tight_layout()
