@@ -113,6 +113,27 @@ def format_design(doc: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _phase_json(p: Any) -> dict[str, Any]:
+    """One phase of a mission (swarm.formation.phases.Phase), validated and designed."""
+    return {
+        "phase": p.index, "name": p.name, "at_s": p.at_s, "morph_s": p.morph_s,
+        "changes": list(p.changes), "velocity_m_s": _floats(p.velocity_m_s),
+        "angular_velocity_rad_s": omega_to_wire(p.angular_velocity_rad_s),
+        "scaling": type(p.scaling).__name__.removeprefix("Scaling").lower(),
+        "scale_base": p.scale_base, "edges": len(p.edges), "loop_gain": p.loop_gain,
+    }
+
+
+def _phase_line(p: dict[str, Any]) -> str:
+    morph = f", morph {p['morph_s']:g} s" if p["morph_s"] else ""
+    return (
+        f"phase {p['phase']} {p['name']!r} at {p['at_s']:g} s ({', '.join(p['changes'])}{morph}):"
+        f" velocity {p['velocity_m_s']} m/s, angular velocity {p['angular_velocity_rad_s']} rad/s,"
+        f" scaling {p['scaling']} x {p['scale_base']:.4g}, {p['edges']} edges, T c lambda_max"
+        f" {p['loop_gain']:.3f}"
+    )
+
+
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(
         prog="swarm design", description="Validate a scenario and print its design."
@@ -128,7 +149,9 @@ def main(argv: list[str]) -> int:
         print(f"swarm design: {exc}", file=sys.stderr)
         return 2
     doc = design_json(scenario, design)
-    print(json.dumps(doc, indent=2) if args.json else format_design(doc))
+    doc["phases"] = [_phase_json(p) for p in scenario.phases]
+    text = format_design(doc) + "".join(f"\n{_phase_line(p)}" for p in doc["phases"])
+    print(json.dumps(doc, indent=2) if args.json else text)
     return 0
 
 
