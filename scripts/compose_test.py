@@ -3,7 +3,7 @@
     python scripts/compose_test.py [--out DIR] [--kill-agent I --kill-at-s T] [--timeout S]
 
 Steps, each skipped when already done (so a second run reuses everything it can):
-  1. podman, podman-compose, netavark, aardvark-dns, runc from apt when missing (root only),
+  1. podman, podman-compose, netavark, aardvark-dns, runc, iptables from apt when missing (root only),
      and /etc/containers/containers.conf: default_ulimits (podman run fails on this VM without
      them: it lacks CAP_SYS_RESOURCE), network_backend = "netavark" (service names resolve) and
      runtime = "runc" (crun refuses the VM's hybrid cgroups).
@@ -52,7 +52,9 @@ COMPOSE_FILES = (REPO / "docker-compose.yml", REPO / "docker-compose.local-route
 # nowhere); a fresh network name has no such past. Leftovers are found by the prefix.
 PROJECT_PREFIX = "swarm-compose-"
 PROJECT = f"{PROJECT_PREFIX}{os.getpid()}"
-PACKAGES = ("podman", "podman-compose", "netavark", "aardvark-dns", "runc")
+# iptables: netavark 1.4 sets up every container network (build steps too) with it; a minimal
+# Debian has none, and netavark then fails with "No such file or directory".
+PACKAGES = ("podman", "podman-compose", "netavark", "aardvark-dns", "runc", "iptables")
 CONTAINERS_CONF = Path("/etc/containers/containers.conf")
 # section -> (key, value): what this VM needs, each set only when the key is absent.
 CONF_SETTINGS = {

@@ -23,19 +23,11 @@ import yaml
 from agent_proc.__main__ import build_parser as agent_parser
 from ground_station.__main__ import build_parser as ground_parser
 from sitl_plant.__main__ import build_parser as plant_parser
+from swarm.commands.record import build_parser as recorder_parser
+from swarm.commands.router import build_parser as router_parser
 from swarm.formation.scenario import load_scenario
 from swarm.messages import AgentStatus, ControlReport, TruthFrame
 from swarm.recording.mcap_io import ReadState, iter_messages
-
-# The argparse front-ends are moving into swarm/commands/: either place will do.
-try:
-    from swarm.commands.router import build_parser as router_parser
-except ImportError:
-    from swarm.net.transport import router_parser
-try:
-    from swarm.commands.record import build_parser as recorder_parser
-except ImportError:
-    from swarm.recording.recorder import build_parser as recorder_parser
 
 REPO = Path(__file__).resolve().parent.parent
 SCRIPT = REPO / "scripts" / "compose_test.py"
@@ -146,9 +138,24 @@ def test_swarm_services_wait_for_the_router_through_the_entry_point():
     assert 'ENTRYPOINT ["python", "/usr/local/bin/swarm-entrypoint"]' in (REPO / "Dockerfile").read_text()
 
 
-@pytest.mark.skipif(shutil.which("docker-compose") is None, reason="Debian's docker-compose not installed")
+def _docker_compose() -> str:
+    """Debian's docker-compose (1.29, the real parser of the file format), installed with
+    apt-get when missing and this is root, as `make compose-test` installs podman."""
+    found = shutil.which("docker-compose")
+    if found is None and os.geteuid() == 0 and shutil.which("apt-get"):
+        env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+        cmd = ["apt-get", "install", "-y", "-qq", "--no-install-recommends", "docker-compose"]
+        if subprocess.run(cmd, capture_output=True, env=env, timeout=600).returncode != 0:
+            subprocess.run(["apt-get", "update", "-qq"], capture_output=True, env=env, timeout=600)
+            subprocess.run(cmd, capture_output=True, env=env, timeout=600, check=True)
+        found = shutil.which("docker-compose")
+    if found is None:
+        pytest.skip("Debian's docker-compose is not installed and cannot be (not root, or no apt-get)")
+    return found
+
+
 def test_docker_compose_config_accepts_the_file():
-    proc = subprocess.run(["docker-compose", "-f", "docker-compose.yml", "config", "-q"], cwd=REPO,
+    proc = subprocess.run([_docker_compose(), "-f", "docker-compose.yml", "config", "-q"], cwd=REPO,
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
 
