@@ -9,7 +9,17 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from support import PY, REPO, Procs, RunResult, free_port_base, machine_stalled_through, new_fleet
+from support import (
+    LOCKSTEP_RUN_S,
+    PY,
+    REPO,
+    Procs,
+    RunResult,
+    free_port_base,
+    lockstep_swarm_run,
+    machine_stalled_through,
+    new_fleet,
+)
 
 
 @pytest.fixture
@@ -27,7 +37,8 @@ def procs(tmp_path: Path) -> Iterator[Procs]:
 @pytest.fixture(scope="session")
 def paper_run(tmp_path_factory) -> RunResult:
     """One real multi-process `swarm run` of the paper's square (plant, 4 agents, recorder,
-    ground station), 14 s of mission; several test modules read its run directory.
+    ground station), 14 s of mission; several test modules read its run directory. Real time:
+    judged with a tolerance no freeze of the machine can break (test_launcher.REAL_TIME_TOL_M).
 
     Run again, once, when the machine stalled through most of the steady-state window (the
     run says "nothing to judge"): that run measured the machine, not the fleet."""
@@ -38,7 +49,7 @@ def paper_run(tmp_path_factory) -> RunResult:
         plant_base = free_port_base(8)
         argv = [
             PY, "-m", "swarm", "run", str(REPO / "scenarios" / "paper_square.toml"),
-            "--out", str(out), "--duration", "14", "--fleet", fleet,
+            "--out", str(out), "--duration", "14", "--fleet", fleet, "--converge-tol", "0.25",
             "--agent-port-base", str(agent_base), "--plant-port-base", str(plant_base),
         ]
         proc = subprocess.run(argv, capture_output=True, text=True, timeout=240, cwd=REPO)
@@ -55,12 +66,4 @@ def paper_lockstep_run(tmp_path_factory) -> RunResult:
     plant steps only when every agent sent its tick, so a busy or frozen machine cannot bend
     the run, and its accuracy is judged on the raw maximum (no stall exclusion, no retry)."""
     out = tmp_path_factory.mktemp("paper_lockstep_run")
-    fleet = new_fleet("lrun")
-    base = free_port_base(8)
-    argv = [
-        PY, "-m", "swarm", "run", str(REPO / "scenarios" / "paper_square.toml"), "--lockstep",
-        "--out", str(out), "--duration", "14", "--fleet", fleet,
-        "--agent-port-base", str(base), "--plant-port-base", str(base + 4),
-    ]
-    proc = subprocess.run(argv, capture_output=True, text=True, timeout=600, cwd=REPO)
-    return RunResult(out, proc.returncode, proc.stdout, proc.stderr, fleet)
+    return lockstep_swarm_run(REPO / "scenarios" / "paper_square.toml", out, LOCKSTEP_RUN_S)

@@ -8,6 +8,7 @@ import json
 import os
 import random
 import socket
+import subprocess
 import sys
 import time
 import uuid
@@ -90,6 +91,24 @@ class RunResult:
     @property
     def mcap(self) -> Path:
         return self.out / "run.mcap"
+
+
+# The mission seconds of the shared paper_lockstep_run (conftest); test_agent's runs match it.
+LOCKSTEP_RUN_S = 14.0
+
+
+def lockstep_swarm_run(scenario: Path, out: Path, duration_s: float, prefix: str = "lrun") -> RunResult:
+    """One `swarm run SCENARIO --lockstep` (its own fleet name and ports) into `out`: a whole
+    multi-process run in simulated time, which a busy or frozen machine cannot bend."""
+    fleet = new_fleet(prefix)
+    base = free_port_base(8)
+    argv = [
+        PY, "-m", "swarm", "run", str(scenario), "--lockstep", "--out", str(out),
+        "--duration", f"{duration_s:g}", "--fleet", fleet,
+        "--agent-port-base", str(base), "--plant-port-base", str(base + 4),
+    ]
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=600, cwd=REPO)
+    return RunResult(out, proc.returncode, proc.stdout, proc.stderr, fleet)
 
 
 def machine_stalled_through(out: Path) -> bool:

@@ -1,10 +1,15 @@
 """Agent processes in real runs: the SITL plant + 4 `swarm-agent` processes + a ground side.
 
-Two module-scoped runs of the paper's square share their costs between the assertions:
-  - `paper`: refusals and malformed inputs before the upload, a 20 s mission, then the fleet
+The accuracy of the law is judged on lockstep runs (`swarm run --lockstep`: simulated time, which
+a busy or frozen machine cannot bend), on the raw maxima:
+  - `paper_lockstep_run` (conftest) and `turned_lockstep`, the same square with every vehicle
+    on another heading: the paper's motion, and the same motion in the world for any heading.
+Two module-scoped real-time runs share their costs between the assertions that no load can
+break (refusals, counted garbage, lifecycle, holds, rejoin; generous bounds):
+  - `paper`: refusals and malformed inputs before the upload, a mission, then the fleet
     commands (hold, resume, stop, land) and a SIGTERM;
-  - `turned`: every vehicle with another heading, a 20 s mission compared with `paper`, then
-    agent 3 is SIGKILLed (all others neighbour it), restarted and rejoins with the same t0.
+  - `turned`: other headings, a short mission, then agent 3 is SIGKILLed (all others
+    neighbour it), restarted and rejoins with the same t0.
 Formation numbers come from the plant's truth (never seen by the agents).
 """
 
@@ -24,12 +29,23 @@ import pytest
 from harness import (
     FleetHarness,
     FormationMetrics,
-    check_steady_state,
     design_angular_velocity,
+    edge_list,
     formation_metrics,
     max_edge_errors,
+    plan_configs,
 )
-from support import PY, REPO, Procs, free_port_base, new_fleet, wait_for
+from support import (
+    LOCKSTEP_RUN_S,
+    PY,
+    REPO,
+    Procs,
+    RunResult,
+    free_port_base,
+    lockstep_swarm_run,
+    new_fleet,
+    wait_for,
+)
 
 from swarm.formation import control, scaling
 from swarm.messages import (
@@ -38,15 +54,25 @@ from swarm.messages import (
     AgentStatus,
     ConfigEdge,
     ControlReport,
+    FleetCommand,
     MuComponents,
+    TruthFrame,
+    decode,
     encode,
 )
 from swarm.net import keys, transport
+from swarm.recording.mcap_io import iter_messages
 
 SCENARIO = REPO / "scenarios" / "paper_square.toml"
-RUN_S = 20.0
+RUN_S = 12.0  # the real-time `paper` mission
 WINDOW = (RUN_S / 2, RUN_S)
+TURNED_RUN_S = 6.0  # the real-time `turned` mission before the kill
+LOCKSTEP_WINDOW = (LOCKSTEP_RUN_S / 2, LOCKSTEP_RUN_S)
 TURNED_HEADINGS_DEG = [170.0, -100.0, 35.0, -15.0]
+# The reconvergence after the restart, in real time: max |e| under this for RECONVERGED_HOLD_S.
+# Generous, so that the machine's freezes (up to ~0.09 m on the breathing square) cannot break it.
+RECONVERGED_M = 0.2
+RECONVERGED_HOLD_S = 2.0
 
 pytestmark = pytest.mark.slow
 
@@ -64,22 +90,51 @@ def expected_angular_velocity(w: float, cfg: AgentConfig, t_s: np.ndarray) -> fl
 class Run:
     harness: FleetHarness
     t0_ns: int
-    metrics: FormationMetrics
     reports: list[ControlReport]
     states: list[AgentState]
     statuses: list[AgentStatus]
     notes: dict = field(default_factory=dict)
 
 
-def _measure(h: FleetHarness, t0: int) -> FormationMetrics:
-    return formation_metrics(h.truth(), h.edges(), h.scaling(), t0, WINDOW, reports=h.controls())
+@dataclass
+class Lockstep:
+    """A finished lockstep `swarm run`, read back from its MCAP."""
+
+    run: RunResult
+    t0_ns: int
+    frames: list[TruthFrame]
+    configs: dict[int, AgentConfig]
+    metrics: FormationMetrics  # over LOCKSTEP_WINDOW, every frame (no stall exclusion)
 
 
-def _mission(h: FleetHarness) -> tuple[int, FormationMetrics]:
-    h.takeoff()
-    t0 = h.start()
-    h.wait_mission_time(RUN_S + 0.2)
-    return t0, _measure(h, t0)
+def _lockstep(run: RunResult, scenario: Path) -> Lockstep:
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    t0, frames = None, []
+    for topic, _log, _pub, data in iter_messages(run.mcap):
+        if topic.endswith("/plant/truth"):
+            frames.append(decode(data, TruthFrame))
+        elif t0 is None and topic.endswith("/cmd"):
+            cmd = decode(data, FleetCommand)
+            if cmd.kind == "start":
+                t0 = cmd.t0_ns
+    assert t0 is not None, f"{run.mcap}: no start command"
+    configs = plan_configs(scenario, run.fleet)
+    spec = next(iter(configs.values())).scaling
+    metrics = formation_metrics(frames, edge_list(configs), spec, t0, LOCKSTEP_WINDOW)
+    return Lockstep(run, t0, frames, configs, metrics)
+
+
+@pytest.fixture(scope="module")
+def paper_lockstep(paper_lockstep_run) -> Lockstep:
+    return _lockstep(paper_lockstep_run, SCENARIO)
+
+
+@pytest.fixture(scope="module")
+def turned_lockstep(tmp_path_factory) -> Lockstep:
+    """The paper's square with every vehicle on another heading, in lockstep."""
+    tmp = tmp_path_factory.mktemp("turned_lockstep")
+    scenario = _turned_scenario(tmp)
+    return _lockstep(lockstep_swarm_run(scenario, tmp / "run", LOCKSTEP_RUN_S, "lturn"), scenario)
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +174,6 @@ def paper(tmp_path_factory):
             cmd_raw.undeclare()
             t0 = h.start()
             h.wait_mission_time(RUN_S + 0.2)
-            metrics = _measure(h, t0)
             reports = h.controls()
             states = h.states()
             # Commands after the measured window.
@@ -140,7 +194,7 @@ def paper(tmp_path_factory):
             proc.signal(signal.SIGTERM)
             notes["sigterm_code"] = proc.wait(15)
             notes["agent1_log"] = procs.log("agent1")
-            yield Run(h, t0, metrics, reports, states, h.status_log(), notes)
+            yield Run(h, t0, reports, states, h.status_log(), notes)
     finally:
         procs.close()
 
@@ -174,7 +228,9 @@ def turned(tmp_path_factory):
             h.start_agents()
             h.wait_state("waiting_config")
             h.upload()
-            t0, metrics = _mission(h)
+            h.takeoff()
+            t0 = h.start()
+            h.wait_mission_time(TURNED_RUN_S)
             # Kill agent 3: agents 1, 2 and 4 all neighbour it.
             notes["kill_ns"] = h.kill(3)
             time.sleep(1.5)
@@ -190,18 +246,19 @@ def turned(tmp_path_factory):
             spec, edges = h.scaling(), h.edges()
 
             def reconverged() -> float | None:
-                """Mission time since which max |e| < 5 cm, once that has held for 2 s."""
+                """Mission time since which max |e| < RECONVERGED_M, once that has held for
+                RECONVERGED_HOLD_S."""
                 t, err = max_edge_errors(h.truth(), edges, spec, t0)
                 keep = t >= (notes["running_ns"] - t0) / 1e9
                 t, err = t[keep], err[keep]
-                bad = np.flatnonzero(err >= 0.05)
+                bad = np.flatnonzero(err >= RECONVERGED_M)
                 first_good = int(bad[-1]) + 1 if bad.size else 0
-                if first_good >= t.size or t[-1] - t[first_good] < 2.0:
+                if first_good >= t.size or t[-1] - t[first_good] < RECONVERGED_HOLD_S:
                     return None
                 return float(t[first_good])
 
             notes["reconverged_t_s"] = wait_for(reconverged, 20, "the formation to reconverge")
-            yield Run(h, t0, metrics, h.controls(), h.states(), h.status_log(), notes)
+            yield Run(h, t0, h.controls(), h.states(), h.status_log(), notes)
     finally:
         procs.close()
 
@@ -209,16 +266,21 @@ def turned(tmp_path_factory):
 # --- the paper's motion -----------------------------------------------------------------------
 
 
-def test_paper_square_converges_to_the_papers_motion(paper):
-    m = paper.metrics
-    check_steady_state(m, "paper square")
+def test_paper_square_converges_to_the_papers_motion(paper_lockstep):
+    """Judged in lockstep on the raw maximum (every frame of the window)."""
+    m = paper_lockstep.metrics
+    print(
+        f"paper square (lockstep): steady-state max |e| {m.raw_steady_state_max_abs_error_m:.5f} m,"
+        f" angular velocity {m.angular_velocity_rad_s:.5f} rad/s, side {m.side_m.min():.3f}..{m.side_m.max():.3f} m"
+    )
+    assert m.raw_steady_state_max_abs_error_m < 0.05
     w = design_angular_velocity(SCENARIO)
     assert w == pytest.approx(1 / 7.5, rel=1e-6)
-    want = expected_angular_velocity(w, paper.harness.configs[1], m.t_s)
+    want = expected_angular_velocity(w, paper_lockstep.configs[1], m.t_s)
     print(f"angular velocity: design {w:.5f}, expected mean over the window {want:.5f} rad/s")
     assert abs(m.angular_velocity_rad_s - want) <= 0.02 * abs(want)
     # The square breathes between 11 and 19 m (15 m +- 2 h with h = 2).
-    assert 10.8 < m.side_kept_m.min() < 11.3 and 18.7 < m.side_kept_m.max() < 19.2
+    assert 10.8 < m.side_m.min() < 11.3 and 18.7 < m.side_m.max() < 19.2
 
 
 def test_control_reports_carry_inputs_and_timing_and_replay_exactly(paper):
@@ -293,32 +355,30 @@ def test_lifecycle_transitions_and_commands(paper):
 # --- headings, and a neighbour killed and restarted -------------------------------------------
 
 
-def test_initial_headings_do_not_change_the_formation_motion(paper, turned):
-    a, b = paper.metrics, turned.metrics
-    check_steady_state(b, "other headings")
-    assert abs(b.angular_velocity_rad_s - a.angular_velocity_rad_s) <= 0.02 * abs(a.angular_velocity_rad_s)
-    # The same motion in the world, not only the same numbers: the same heading, and the same
-    # centroid path up to what the asynchronous start transient (3 m perturbations corrected
-    # at up to c * 3 = 15 m/s) leaves; a heading leaking into the law would differ by metres.
-    t = np.linspace(*WINDOW, 200)
-    # The same breathing: the sides agree at every instant both runs measured outside the
-    # machine's stalls (a freeze bends the side like any edge; extremes taken over different
-    # frames would compare different moments of the breath).
-    both = (np.interp(t, a.t_s, a.kept.astype(float)) > 0.999) & (np.interp(t, b.t_s, b.kept.astype(float)) > 0.999)
-    side_gap = float(np.max(np.abs(np.interp(t, a.t_s, a.side_m) - np.interp(t, b.t_s, b.side_m))[both]))
-    print(f"sides differ by at most {side_gap:.3f} m at {both.sum()} common instants outside stalls")
-    assert both.sum() > 50 and side_gap < 0.1
+def test_initial_headings_do_not_change_the_formation_motion(paper_lockstep, turned_lockstep):
+    """Lockstep runs of the same square, one with every vehicle on another heading: the law works
+    in relative positions rotated into each body frame, so the world motion must not change
+    beyond what MAVLink's float32 fields and the heading's own float rounding leave."""
+    a, b = paper_lockstep.metrics, turned_lockstep.metrics
+    print(f"other headings (lockstep): steady-state max |e| {b.raw_steady_state_max_abs_error_m:.5f} m")
+    assert b.raw_steady_state_max_abs_error_m < 0.05
+    assert abs(b.angular_velocity_rad_s - a.angular_velocity_rad_s) <= 1e-4 * abs(a.angular_velocity_rad_s)
+    t = np.linspace(*LOCKSTEP_WINDOW, 200)
+    side_gap = float(np.max(np.abs(np.interp(t, a.t_s, a.side_m) - np.interp(t, b.t_s, b.side_m))))
     centroid_gap = max(
         np.max(np.abs(np.interp(t, a.t_s, a.centroid_ne_m[:, k]) - np.interp(t, b.t_s, b.centroid_ne_m[:, k])))
         for k in (0, 1)
     )
     dh = np.interp(t, a.t_s, a.heading_rad) - np.interp(t, b.t_s, b.heading_rad)
     heading_gap = float(np.max(np.abs(np.angle(np.exp(1j * dh)))))
-    print(f"runs differ by at most {centroid_gap:.3f} m (centroid) and {heading_gap:.4f} rad (heading)")
-    # 0.03 rad is 0.3 m at the square's 10.6 m half-diagonal: the centroid's tolerance.
-    assert centroid_gap < 0.3 and heading_gap < 0.03
+    print(
+        f"runs differ by at most {side_gap:.2e} m (side), {centroid_gap:.2e} m (centroid) and"
+        f" {heading_gap:.2e} rad (heading)"
+    )
+    # A heading leaking into the law would differ by metres; the runs agree below 1e-5 here.
+    assert side_gap < 1e-3 and centroid_gap < 1e-3 and heading_gap < 1e-4
     # The vehicles really did fly with other headings (yaw rate 0 kept them).
-    yaws = {v.id: v.yaw for v in turned.harness.truth()[-1].vehicles}
+    yaws = {v.id: v.yaw for v in turned_lockstep.frames[-1].vehicles}
     for i, deg in enumerate(TURNED_HEADINGS_DEG, start=1):
         assert abs(math.remainder(yaws[i] - math.radians(deg), 2 * math.pi)) < 1e-6
 
@@ -344,7 +404,10 @@ def test_killed_neighbour_makes_its_neighbours_hold_and_the_restart_reconverges(
             if v.id != 3:
                 assert math.hypot(v.velocity[0], v.velocity[1]) < 1e-6
     rejoin_t = (n["rejoin_ns"] - turned.t0_ns) / 1e9
-    print(f"restart: reconverged at t = {n['reconverged_t_s']:.2f} s, {n['reconverged_t_s'] - rejoin_t:.2f} s after the start command")
+    print(
+        f"restart: max |e| < {RECONVERGED_M} m from t = {n['reconverged_t_s']:.2f} s,"
+        f" {n['reconverged_t_s'] - rejoin_t:.2f} s after the start command"
+    )
     assert n["reconverged_t_s"] - rejoin_t < 15
 
 
