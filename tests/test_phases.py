@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import re
 import subprocess
+import time
 
 import msgspec
 import numpy as np
@@ -142,7 +143,7 @@ def test_phased_mission_lockstep_acceptance(tmp_path):
 
 
 SPIN = """name = "spin-live"
-duration_s = 26.0
+duration_s = 30.0
 [formation]
 positions = [[0, 0], [15, 0], [15, 15], [0, 15]]
 edges = [[1, 2], [2, 3], [3, 1], [4, 3], [4, 1]]
@@ -154,17 +155,18 @@ perturbation_m = 0.5
 """
 
 
-def _phase_cmd(fleet: str, path, at: float) -> subprocess.CompletedProcess:
+def _phase_cmd(fleet: str, path, at: float, *extra: str) -> subprocess.CompletedProcess:
     argv = [PY, "-m", "ground_station", "phase", str(path), "--fleet", fleet, "--at", f"{at:g}",
-            "--lockstep", "--wait-agents", "5"]
+            "--lockstep", "--wait-agents", "5", *extra]
     return subprocess.run(argv, capture_output=True, text=True, timeout=60, cwd=REPO)
 
 
 @pytest.mark.slow
 def test_live_phase_upload_refused_then_accepted(tmp_path):
     """A paced lockstep run (--speed 1): a non-rigid phase and a late one are refused with the
-    reason and change nothing; a valid one is acked by every agent before its switch, and all
-    four switch on the same tick."""
+    reason by the ground station, a late one that passes it is refused by every agent, and none
+    changes anything; a valid one is acked by every agent before its switch, all four switch on
+    the same tick, and replay --verify reproduces the flight across the in-flight change."""
     scenario = tmp_path / "spin.toml"
     scenario.write_text(SPIN)
     (tmp_path / "line.toml").write_text("morph_s = 2.0\n[formation]\npositions = [[0, 0], [5, 0], [10, 0], [15, 0]]\n")
@@ -186,7 +188,13 @@ def test_live_phase_upload_refused_then_accepted(tmp_path):
         late = _phase_cmd(fleet, tmp_path / "go.toml", 1.0)
         assert late.returncode != 0 and "too late" in late.stderr, late.stderr
         now_s = float(re.search(r"mission time t = ([0-9.]+) s", late.stderr).group(1))
-        at = float(round(now_s + 5.0))
+        seen = time.monotonic()  # paced lockstep: sim time goes at (at most) wall speed
+        # Past the ground station's own check (--margin): every agent refuses it by its clock.
+        past = _phase_cmd(fleet, tmp_path / "go.toml", 1.0, "--margin", "-1000")
+        assert past.returncode != 0, past.stdout
+        assert "not every agent took it" in past.stderr, past.stderr
+        assert "too late: phase 1 switches at t = 1.000 s" in past.stderr, past.stderr
+        at = float(round(now_s + time.monotonic() - seen + 6.0))
         good = _phase_cmd(fleet, tmp_path / "go.toml", at)
         assert good.returncode == 0, good.stdout + good.stderr
         ahead = float(re.search(r"acked by agents 1, 2, 3, 4 ([0-9.]+) s before its switch", good.stdout).group(1))
@@ -208,3 +216,8 @@ def test_live_phase_upload_refused_then_accepted(tmp_path):
     assert len(active) == 4
     for cids in active.values():
         assert len(dict.fromkeys(cids)) == 2, active
+    verify = subprocess.run(
+        [PY, "-m", "swarm", "replay", str(out / "run.mcap"), "--verify"],
+        capture_output=True, text=True, timeout=300, cwd=REPO,
+    )
+    assert verify.returncode == 0 and "verify: PASS" in verify.stdout, verify.stdout[-2000:]
