@@ -29,7 +29,7 @@ from pathlib import Path
 from types import FrameType
 from typing import IO
 
-from ground_station.mission import Mission, prepare_mission
+from ground_station.mission import Mission, configs_of_record, prepare_mission
 from ground_station.monitor import Monitor, Screen
 from ground_station.phase_upload import upload_phase
 from ground_station.rejoin import Rejoiner
@@ -51,7 +51,8 @@ from ground_station.station import (
     GroundStation,
 )
 from swarm.clock import NS_PER_S, SIM_EPOCH_NS
-from swarm.messages import AgentConfig
+from swarm.errors import SwarmError
+from swarm.messages import AgentConfig, DesignRecord
 from swarm.net import keys
 from swarm.net.mission import MissionService
 from swarm.net.transport import ZenohOptions
@@ -383,9 +384,7 @@ def _dispatch(station: GroundStation, opts: GroundOptions, mission: Mission | No
             return _monitor(station, opts, mission, io)
         case "run":
             assert mission is not None
-            adopt = lambda record: setattr(station, "design", record)  # noqa: E731 (a phase upload's)
-            with MissionService(station.session, station.fleet, mission.record, on_newer=adopt):
-                return _run_mission(station, opts, mission, io)
+            return _run_mission(station, opts, mission, io)
         case "phase":
             return upload_phase(station, opts, io)
     return _fleet_command(station, opts, mission, io)
@@ -483,6 +482,14 @@ def _run_mission(station: GroundStation, opts: GroundOptions, mission: Mission, 
     )
     airborne = False
 
+    def adopt(record: DesignRecord) -> None:
+        """A phase uploaded in flight: re-publish it, and rejoin agents with it."""
+        station.design = record
+        if record.config_id is not None:
+            threading.Thread(target=_adopt_configs, args=(rejoiner, record), daemon=True).start()
+
+    service = MissionService(station.session, station.fleet, mission.record, on_newer=adopt)
+
     def took_off() -> None:
         nonlocal airborne
         airborne = True
@@ -530,6 +537,8 @@ def _run_mission(station: GroundStation, opts: GroundOptions, mission: Mission, 
                 raise Interrupted(f"interrupted: stop sent to agents {id_list(ids)}") from exc
             raise Interrupted("interrupted before takeoff: nothing sent to fly") from exc
         raise
+    finally:
+        service.close()
     final_error = "-" if last.max_abs_error_m is None else f"{last.max_abs_error_m:.3f}"
     io.say(
         f"mission done after {duration_s:g} s: max |e| {final_error} m at the end;"
@@ -541,6 +550,13 @@ def _run_mission(station: GroundStation, opts: GroundOptions, mission: Mission, 
     if opts.land:
         station.require_acked(_command(station, io, "land", ids))
     return EXIT_OK
+
+
+def _adopt_configs(rejoiner: Rejoiner, record: DesignRecord) -> None:
+    try:
+        rejoiner.configs = configs_of_record(record)
+    except SwarmError as exc:  # it was validated by the uploader: only a version skew lands here
+        print(f"swarm-ground: cannot adopt the phase upload's design: {exc}", file=sys.stderr)
 
 
 def _stop_after_interrupt(station: GroundStation, ids: tuple[int, ...], io: _Out) -> None:

@@ -16,7 +16,7 @@ from swarm.errors import DesignError, ScenarioError
 from swarm.messages import AgentConfig, DesignRecord
 from swarm.net import keys
 
-__all__ = ["Mission", "prepare_mission", "new_config_id", "edge_table"]
+__all__ = ["Mission", "prepare_mission", "new_config_id", "edge_table", "configs_of_record"]
 
 
 def new_config_id() -> int:
@@ -87,6 +87,18 @@ def prepare_mission(path: str | Path, fleet: str, config_id: int | None = None) 
         scenario=scenario,
         design=design,
     )
+
+
+def configs_of_record(record: DesignRecord) -> dict[int, AgentConfig]:
+    """The agents' configurations of a design record that names its config_id (a phase
+    upload's: the scenario text with every phase, designed again exactly as it was)."""
+    from swarm.formation.scenario import parse_scenario
+
+    _load, design_formation, _record, make_agent_configs = _formation_core()
+    if record.config_id is None:
+        raise DesignError(f"design record of {record.scenario!r} names no configuration id")
+    scenario = parse_scenario(record.scenario_toml)
+    return dict(make_agent_configs(scenario, design_formation(scenario), record.fleet, record.config_id))
 
 
 def _check_shares(record: DesignRecord, configs: dict[int, AgentConfig], fleet: str, cid: int) -> None:

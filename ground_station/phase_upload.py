@@ -16,6 +16,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import msgspec
+
 from ground_station.mission import new_config_id
 from ground_station.results import EXIT_OK, GroundError, NoAgents, id_list
 from swarm.clock import NS_PER_S
@@ -101,7 +103,8 @@ def upload_phase(station: GroundStation, opts: GroundOptions, io: _Out) -> int:
             station.upload({a: back[a] for a in taken})
         raise _refuse(f"not every agent took it ({report.reason()}); agents {id_list(taken) or '-'} got their previous configuration back")
     ahead_s = at_s - (station.clock.now_ns() - t0) / NS_PER_S
-    station.publish_design(make_design_record(scenario, design, station.fleet))
+    record = make_design_record(scenario, design, station.fleet)
+    station.publish_design(msgspec.structs.replace(record, config_id=cid))
     io.table(f"phase {len(scenario.phases)} at t = {at_s:g} s, config {cid} ({source} + {path.name})", report.table())
     io.say(f"phase {len(scenario.phases)} acked by agents {id_list(ids)} {ahead_s:.3f} s before its switch at t = {at_s:g} s")
     return EXIT_OK

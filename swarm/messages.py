@@ -342,6 +342,7 @@ class DesignRecord(_Msg, kw_only=True):
     edges: list[DesignEdge]
     rigidity: dict[str, Any] = {}
     scenario_toml: str = ""
+    config_id: int | None = None  # the agents' configuration of this design (a phase upload's)
 
 
 # --- plant ------------------------------------------------------------------------------------

@@ -25,6 +25,7 @@ from swarm.formation.design import design_formation
 from swarm.formation.plan import make_agent_configs
 from swarm.formation.scenario import bundled, load_scenario, parse_scenario
 from swarm.formation.sim import simulate
+from swarm.net import keys
 from swarm.recording.mcap_io import iter_records
 
 SQUARE = bundled("square_phases").read_text()
@@ -221,3 +222,31 @@ def test_live_phase_upload_refused_then_accepted(tmp_path):
         capture_output=True, text=True, timeout=300, cwd=REPO,
     )
     assert verify.returncode == 0 and "verify: PASS" in verify.stdout, verify.stdout[-2000:]
+
+
+def test_mission_service_serves_and_adopts_a_phase_upload():
+    """Real Zenoh: the running ground station's mission is queryable, and a design that extends
+    it (a phase upload's) replaces it and is handed on; its configurations are re-derived
+    exactly (the rejoiner's)."""
+    from ground_station.mission import configs_of_record
+    from swarm.formation.phases import phase_toml
+    from swarm.formation.plan import make_design_record
+    from swarm.net import transport
+    from swarm.net.mission import MissionService, query_mission
+
+    fleet = new_fleet("phms")
+    base = parse_scenario(BASE)
+    record = make_design_record(base, design_formation(base), fleet)
+    text = BASE + phase_toml({"at_s": 12.0, "motion": {"velocity": [0.5, 0.0]}})
+    phased = parse_scenario(text)
+    newer = msgspec.structs.replace(make_design_record(phased, design_formation(phased), fleet), config_id=7)
+    adopted = []
+    with transport.open_session() as ground, transport.open_session() as other:
+        with MissionService(ground, fleet, record, on_newer=adopted.append):
+            got = wait_for(lambda: query_mission(other, fleet, 1.0), 10, "the mission served")
+            assert got.scenario_toml == BASE
+            with transport.ReliablePublisher(other, keys.ground_design(fleet)) as pub:
+                wait_for(lambda: (pub.put(newer), adopted)[1], 10, "the phase upload adopted")
+            assert query_mission(other, fleet, 1.0).scenario_toml == text
+    assert adopted[0].config_id == 7
+    assert configs_of_record(adopted[0]) == make_agent_configs(phased, design_formation(phased), fleet, 7)
