@@ -122,14 +122,18 @@ def phase_section(run: RunData, scenario: Any) -> dict[str, Any]:
                                    "relative_error": _rel(speed, v_design)},
         })
     switches = []
+    period_ns = round(1e9 / scenario.rate_hz)
+    t0 = run.t0_ns
     for ph in phases[1:]:
         firsts = {aid: ticks[ph.index] for aid, ticks in run.phase_ticks.items() if ph.index in ticks}
-        t0 = run.t0_ns
+        # The tick of the mission grid t0 + k T (a real-time tick runs a little after its instant).
+        grid = {a: (ns - t0) // period_ns for a, ns in firsts.items()} if t0 is not None else {}
         switches.append({
             "phase": ph.index, "at_s": ph.at_s,
             "first_tick_t_s": {str(a): (ns - t0) / 1e9 if t0 is not None else None for a, ns in sorted(firsts.items())},
+            "first_tick_grid": {str(a): int(k) for a, k in sorted(grid.items())},
             "agents": len(firsts),
-            "same_tick": (len(firsts) == len(scenario.positions_m) and len(set(firsts.values())) == 1)
+            "same_tick": (len(grid) == len(scenario.positions_m) and len(set(grid.values())) == 1)
             if run.phase_ticks else None,
         })
     return {"phases": rows, "switches": switches}
@@ -152,12 +156,12 @@ def phase_lines(section: dict[str, Any]) -> list[str]:
             f" (design {_f(v.get('design'))})"
         )
     for s in section["switches"]:
-        ticks = sorted(set(s["first_tick_t_s"].values()), key=lambda x: (x is None, x))
+        ticks = sorted(set(s["first_tick_grid"].values()))
         if s["same_tick"] is None:
             lines.append(f"  switch to phase {s['phase']} at {s['at_s']:g} s: no control reports")
             continue
         lines.append(
             f"  switch to phase {s['phase']} at {s['at_s']:g} s: {s['agents']} agents,"
-            f" first ticks {ticks} -> {'same tick' if s['same_tick'] else 'NOT the same tick'}"
+            f" first tick (mission grid) {ticks} -> {'same tick' if s['same_tick'] else 'NOT the same tick'}"
         )
     return lines
