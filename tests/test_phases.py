@@ -250,3 +250,11 @@ def test_mission_service_serves_and_adopts_a_phase_upload():
             assert query_mission(other, fleet, 1.0).scenario_toml == text
     assert adopted[0].config_id == 7
     assert configs_of_record(adopted[0]) == make_agent_configs(phased, design_formation(phased), fleet, 7)
+
+
+def test_progress_line_names_the_phase():
+    from swarm.commands.progress import progress_line
+
+    line = progress_line(21.0, 32.0, {1: "running", 2: "running"}, 0.0012, 50.0, 2)
+    assert line == "t 21.0/32 s | phase 2 | 2 running | max |e| 0.001 m | loop 50.0 Hz"
+    assert "phase" not in progress_line(3.0, 32.0, {1: "running"}, 0.0012, 50.0)

@@ -37,6 +37,7 @@ class _Control(msgspec.Struct):
     agent_id: int
     t_s: float | None = None
     edges: list[_Edge] = []
+    phase: int = 0
 
 
 _status_decoder = msgspec.json.Decoder(_Status)
@@ -50,14 +51,17 @@ def progress_line(
     states: dict[int, str],
     max_error_m: float | None,
     loop_rate_hz: float | None,
+    phase: int = 0,
 ) -> str:
-    """e.g. "t 12.3/20 s | 4 running | max |e| 0.021 m | loop 49.8 Hz" ("-" for unknowns)."""
+    """e.g. "t 12.3/20 s | 4 running | max |e| 0.021 m | loop 49.8 Hz" ("-" for unknowns;
+    "t 12.3/20 s | phase 2 | ..." once a phased mission is past its base)."""
     t_text = "-" if t_s is None else f"{max(t_s, 0.0):.1f}"
     counts = Counter(states.values())
     fleet = ", ".join(f"{n} {s}" for s, n in sorted(counts.items())) or "no agent heard yet"
     err = "-" if max_error_m is None else f"{max_error_m:.3f}"
     rate = "-" if loop_rate_hz is None else f"{loop_rate_hz:.1f}"
-    return f"t {t_text}/{total_s:g} s | {fleet} | max |e| {err} m | loop {rate} Hz"
+    where = f" | phase {phase}" if phase else ""
+    return f"t {t_text}/{total_s:g} s{where} | {fleet} | max |e| {err} m | loop {rate} Hz"
 
 
 class Progress:
@@ -83,6 +87,7 @@ class Progress:
         self._rates: dict[int, float] = {}
         self._errors: dict[int, float] = {}
         self._t_s: float | None = None
+        self._phase = 0
         self._last_print: float | None = None
         self._width = 0
         self._subs = [
@@ -110,6 +115,7 @@ class Progress:
                 self._t_s = c.t_s if self._t_s is None else max(self._t_s, c.t_s)
             if c.edges:
                 self._errors[c.agent_id] = max(abs(e.error_m) for e in c.edges)
+            self._phase = max(self._phase, c.phase)
 
     def line(self) -> str:
         with self._lock:
@@ -119,6 +125,7 @@ class Progress:
                 dict(self._states),
                 max(self._errors.values()) if self._errors else None,
                 min(self._rates.values()) if self._rates else None,
+                self._phase,
             )
 
     def tick(self) -> None:
