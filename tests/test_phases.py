@@ -258,3 +258,29 @@ def test_progress_line_names_the_phase():
     line = progress_line(21.0, 32.0, {1: "running", 2: "running"}, 0.0012, 50.0, 2)
     assert line == "t 21.0/32 s | phase 2 | 2 running | max |e| 0.001 m | loop 50.0 Hz"
     assert "phase" not in progress_line(3.0, 32.0, {1: "running"}, 0.0012, 50.0)
+
+
+def test_each_agents_own_morph_share_is_the_formations_per_agent_design():
+    """What an agent solves alone during a morph (phase_law) is exactly its share of the
+    minimum-norm feed-forward of the whole morphing formation (the simulator's)."""
+    from swarm.formation.design import rigid_motion_velocities, solve_per_agent
+    from swarm.formation.phases import mission_phases
+
+    scenario = load_scenario(bundled("rectangle_to_hexagon"))
+    morph = mission_phases(scenario)[1]
+    configs = make_agent_configs(scenario, design_formation(scenario), "f", 1)
+    for t in (8.0, 9.3, 11.0, 13.99):
+        tau = (t - morph.at_s) / morph.morph_s
+        h, dh = tau * tau * (3 - 2 * tau), 6 * tau * (1 - tau) / morph.morph_s
+        shape = (1 - h) * morph.from_positions_m + h * morph.positions_m
+        u = rigid_motion_velocities(shape, morph.velocity_m_s, morph.angular_velocity_rad_s)
+        x = solve_per_agent(shape, morph.edges, u + dh * (morph.positions_m - morph.from_positions_m))
+        for aid, cfg in configs.items():
+            phase = phase_law.phase_of(cfg, round(t * 1e9))
+            assert phase is not None and phase.phase == 1
+            d, mu = phase_law.law_terms(cfg, phase, t)
+            for row, e in enumerate(phase.edges):
+                k = e.edge - 1
+                want = x.mu[k] if e.tail == aid else x.mu_tilde[k]
+                assert mu[row] == pytest.approx(want, abs=1e-9)
+                assert d[row] == pytest.approx(np.linalg.norm(shape[e.tail - 1] - shape[e.head - 1]), abs=1e-9)
