@@ -129,6 +129,12 @@ def test_phased_mission_lockstep_acceptance(tmp_path):
     assert phases[0]["angular_velocity_rad_s"]["design"] == pytest.approx(0.1)
     assert phases[1]["centroid_speed_m_s"]["design"] == pytest.approx(0.5)
     assert phases[2]["morph_max_abs_error_m"] < 0.05
+    # The processes fly what the sampled one-process simulation of the same law predicts (the
+    # difference is MAVLink's float32 and the homes' grid, as for tests/test_lockstep.py).
+    sim = simulate(load_scenario(bundled("square_phases")), "sampled")
+    err = np.abs(sim.errors_m()).max(axis=1)
+    in_morph = (sim.times_s >= 20.0) & (sim.times_s <= 25.0)
+    assert abs(phases[2]["morph_max_abs_error_m"] - err[in_morph].max()) < 0.002
     for switch in section["switches"]:
         assert switch["agents"] == 4 and switch["same_tick"], switch
         assert set(switch["first_tick_t_s"].values()) == {switch["at_s"]}

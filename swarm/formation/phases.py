@@ -180,9 +180,12 @@ def desired_distances_m(scenario: Scenario, edges: np.ndarray, times_s: np.ndarr
     return out
 
 
-def phased_controller(scenario: Scenario, design: Design) -> Callable[[float, np.ndarray], np.ndarray]:
-    """u(t, p) of the whole formation for the one-process simulator: the phase of the instant
-    t (the law's), with the morph's per-agent feed-forward as the agents compute it."""
+def phased_controller(
+    scenario: Scenario, design: Design, lead_s: float = 0.0
+) -> Callable[[float, np.ndarray], np.ndarray]:
+    """u(t, p) of the whole formation for the one-process simulator, with the morph's per-agent
+    feed-forward as the agents compute it. t is the law's instant; the phase is the tick's,
+    t - lead_s (the sampled simulator's hold lead), as the agents decide it."""
     from swarm.formation import law
     from swarm.formation.design import rigid_motion_velocities, solve_per_agent
 
@@ -191,7 +194,7 @@ def phased_controller(scenario: Scenario, design: Design) -> Callable[[float, np
     comp = scenario.compensate_rotation
 
     def velocities(t_s: float, p: np.ndarray) -> np.ndarray:
-        k = phase_index_at(phases, t_s)
+        k = phase_index_at(phases, t_s - lead_s + 1e-9)
         ph, dz = phases[k], designs[k]
         if ph.from_positions_m is not None and t_s < ph.morph_end_s:
             tau = min(max((t_s - ph.at_s) / ph.morph_s, 0.0), 1.0)

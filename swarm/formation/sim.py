@@ -69,12 +69,14 @@ class SimResult:
         return float(np.max(np.abs(self.errors_m()[self.times_s >= start])))
 
 
-def _controller(scenario: Scenario, design: Design) -> Callable[[float, np.ndarray], np.ndarray]:
+def _controller(
+    scenario: Scenario, design: Design, lead_s: float = 0.0
+) -> Callable[[float, np.ndarray], np.ndarray]:
     """u(t, p): the law with the scenario's d(t) and the design's mu(t)."""
     if scenario.phases:
         from swarm.formation.phases import phased_controller
 
-        return phased_controller(scenario, design)
+        return phased_controller(scenario, design, lead_s)
     d_star = scenario.desired_distances_m
     edges, gain = scenario.edges, scenario.gain
 
@@ -130,6 +132,10 @@ def simulate(
         positions = sol.y.T.reshape(-1, n, m)
         velocities = np.stack([u_of(t, p) for t, p in zip(times, positions, strict=True)])
     elif mode == "sampled":
+        rate = rate_hz or scenario.rate_hz
+        lead = scenario.effective_hold_lead if hold_lead is None else hold_lead
+        if scenario.phases and not measurement_age_s:  # phases switch on the tick, like the agents
+            u_of = _controller(scenario, design, lead / rate)
         positions, velocities = _sampled(
             scenario,
             u_of,
