@@ -20,7 +20,14 @@ import zenoh
 
 from swarm.errors import TransportError
 
-__all__ = ["ZenohOptions", "add_zenoh_args", "zenoh_config", "open_session"]
+__all__ = ["ZenohOptions", "add_zenoh_args", "zenoh_config", "open_session", "ROUTER_LEASE_MS"]
+
+# A router's own lease (Zenoh's default is 10 s). It bounds two things: how long the router's
+# clients take to notice a dead router, and the flush of a closing transport (lease /
+# keep_alive): a client whose link is blackholed is expired after its own lease (agents: 1 s),
+# then its last batches are flushed into the dead socket for that long before its routes and
+# liveliness token go. With 10 s that flush took 2.5 s (a dead agent "alive" for 3.5 s).
+ROUTER_LEASE_MS = 2000
 
 # Machine-local discovery: multicast scouting on loopback. The group is Zenoh's default.
 _MULTICAST_ADDRESS = "224.0.0.224:7446"
@@ -106,6 +113,8 @@ def zenoh_config(opts: ZenohOptions, *, lease_ms: int | None = None) -> zenoh.Co
         for prio in ("interactive_high", "data_high"):
             conf.insert_json5(f"transport/link/tx/queue/size/{prio}", json.dumps(16))
     lease = lease_ms if lease_ms is not None else opts.lease_ms
+    if lease is None and opts.mode == "router" and not opts.config_file:
+        lease = ROUTER_LEASE_MS
     if lease is not None:
         conf.insert_json5("transport/link/tx/lease", json.dumps(int(lease)))
         conf.insert_json5("transport/link/tx/keep_alive", json.dumps(4))
@@ -114,9 +123,22 @@ def zenoh_config(opts: ZenohOptions, *, lease_ms: int | None = None) -> zenoh.Co
     return conf
 
 
+_log_ready = False
+
+
+def _init_zenoh_log() -> None:
+    """Zenoh's own log to stderr, once per process: its errors (a transport closed for a peer
+    that stopped reading, a lease expired) at least, more with RUST_LOG (e.g. zenoh=debug)."""
+    global _log_ready
+    if not _log_ready:
+        _log_ready = True
+        zenoh.init_log_from_env_or("error")
+
+
 def open_session(opts: ZenohOptions | None = None, *, lease_ms: int | None = None) -> zenoh.Session:
     """Open a session (use as a context manager so it is closed)."""
     opts = opts or ZenohOptions()
+    _init_zenoh_log()
     try:
         return zenoh.open(zenoh_config(opts, lease_ms=lease_ms))
     except TransportError:
