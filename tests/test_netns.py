@@ -510,7 +510,16 @@ def test_partition_of_one_agent(netns_ok, procs: Procs, fleet: str, tmp_path: Pa
         # Seen in both clean-clone rehearsals of the whole suite on 2026-12-17, never when this
         # file runs alone (also with two CPU burners): a neighbour received nothing from anyone
         # for ~10 s while agent 2 was cut off. An open defect (the session note), not a pass.
-        pytest.xfail(f"known: the fleet's Zenoh traffic stalled during partition 2: {exc}")
+        # Not a router blocked by the cut client (tests/test_router_stall.py: it is not, here).
+        # Zenoh's own errors (every process logs them since swarm.net.session initialises its
+        # log) name what closed or blocked which transport: they go with the reason.
+        zenoh_errors = [
+            f"{name}: {line[:200]}"
+            for name in ("router", *(f"agent{i}" for i in AGENTS), "ground", "observer")
+            for line in procs.log(name).splitlines()
+            if "ERROR" in line and "zenoh" in line
+        ]
+        pytest.xfail(f"known: the fleet's Zenoh traffic stalled during partition 2: {exc}; zenoh errors: {zenoh_errors[:10]}")
     assert all(t < 1.5 for t in hold2.values()), hold2
     lines = _log_lines_since(agent_log, "holding:", cut2)
     assert lines and (_log_time_ns(lines[0]) - cut2) / 1e9 < 1.5, agent_log[-3000:]
