@@ -511,8 +511,8 @@ def test_partition_of_one_agent(netns_ok, procs: Procs, fleet: str, tmp_path: Pa
         # file runs alone (also with two CPU burners): a neighbour received nothing from anyone
         # for ~10 s while agent 2 was cut off. An open defect (the session note), not a pass.
         # Not a router blocked by the cut client (tests/test_router_stall.py: it is not, here).
-        # Zenoh's own errors (every process logs them since swarm.net.session initialises its
-        # log) name what closed or blocked which transport: they go with the reason.
+        # Zenoh's own errors (logged by every process run with RUST_LOG, e.g. RUST_LOG=error)
+        # name what closed or blocked which transport: they go with the reason.
         zenoh_errors = [
             f"{name}: {line[:200]}"
             for name in ("router", *(f"agent{i}" for i in AGENTS), "ground", "observer")

@@ -127,10 +127,11 @@ _log_ready = False
 
 
 def _init_zenoh_log() -> None:
-    """Zenoh's own log to stderr, once per process: its errors (a transport closed for a peer
-    that stopped reading, a lease expired) at least, more with RUST_LOG (e.g. zenoh=debug)."""
+    """Zenoh's own log, once per process, when RUST_LOG asks for it (e.g. RUST_LOG=error: a
+    transport closed for a peer that stopped reading; zenoh=debug: leases, links, closes).
+    Zenoh writes it to stdout, where some commands print their results: off by default."""
     global _log_ready
-    if not _log_ready:
+    if not _log_ready and os.environ.get("RUST_LOG"):
         _log_ready = True
         zenoh.init_log_from_env_or("error")
 
