@@ -28,6 +28,14 @@ __all__ = ["ZenohOptions", "add_zenoh_args", "zenoh_config", "open_session", "RO
 # then its last batches are flushed into the dead socket for that long before its routes and
 # liveliness token go. With 10 s that flush took 2.5 s (a dead agent "alive" for 3.5 s).
 ROUTER_LEASE_MS = 2000
+# How long a router waits for room in a face's queue for a reliable (BLOCK) message before it
+# closes that face's transport (Zenoh's default: 5 s). Upstream reports (eclipse-zenoh/zenoh
+# #1876, #2709) describe that wait in the router's RX threads, routing tables held, so that one
+# dead face with a full queue stops the routing of everyone for as long. A clean-clone run of
+# tests/test_netns.py showed that shape: 1 s after agent 2's cable was cut (its lease) the
+# router routed nothing to anyone for 10.08 s (two such waits?); tests/router_stall.py did not
+# reproduce it. A face that has not taken a batch for an agent's lease is treated as dead.
+ROUTER_WAIT_BEFORE_CLOSE_US = 1_000_000
 
 # Machine-local discovery: multicast scouting on loopback. The group is Zenoh's default.
 _MULTICAST_ADDRESS = "224.0.0.224:7446"
@@ -113,8 +121,12 @@ def zenoh_config(opts: ZenohOptions, *, lease_ms: int | None = None) -> zenoh.Co
         for prio in ("interactive_high", "data_high"):
             conf.insert_json5(f"transport/link/tx/queue/size/{prio}", json.dumps(16))
     lease = lease_ms if lease_ms is not None else opts.lease_ms
-    if lease is None and opts.mode == "router" and not opts.config_file:
-        lease = ROUTER_LEASE_MS
+    if opts.mode == "router" and not opts.config_file:
+        lease = ROUTER_LEASE_MS if lease is None else lease
+        conf.insert_json5(
+            "transport/link/tx/queue/congestion_control/block/wait_before_close",
+            json.dumps(ROUTER_WAIT_BEFORE_CLOSE_US),
+        )
     if lease is not None:
         conf.insert_json5("transport/link/tx/lease", json.dumps(int(lease)))
         conf.insert_json5("transport/link/tx/keep_alive", json.dumps(4))
