@@ -23,11 +23,13 @@ from swarm.errors import TransportError
 __all__ = ["ZenohOptions", "add_zenoh_args", "zenoh_config", "open_session", "ROUTER_LEASE_MS"]
 
 # A router's own lease (Zenoh's default is 10 s). It bounds two things: how long the router's
-# clients take to notice a dead router, and the flush of a closing transport (lease /
-# keep_alive): a client whose link is blackholed is expired after its own lease (agents: 1 s),
-# then its last batches are flushed into the dead socket for that long before its routes and
-# liveliness token go. With 10 s that flush took 2.5 s (a dead agent "alive" for 3.5 s).
-ROUTER_LEASE_MS = 2000
+# clients take to notice a dead (or stalled) router, and the flush of a closing transport
+# (lease / keep_alive): a client whose link is blackholed is expired after its own lease
+# (agents: 1 s), then its last batches are flushed into the dead socket for lease / 4 before
+# its routes and liveliness token go. With 10 s that took 3.5 s, with 5 s 2.25 s. Not shorter:
+# with 2 s a router stall of 5 s (below) also cost every client its router, and the fleet its
+# liveliness tokens.
+ROUTER_LEASE_MS = 5000
 # How long a router waits for room in a face's queue for a reliable (BLOCK) message before it
 # closes that face's transport (Zenoh's default: 5 s). Upstream reports (eclipse-zenoh/zenoh
 # #1876, #2709) describe that wait in the router's RX threads, routing tables held, so that one
