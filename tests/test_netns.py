@@ -510,7 +510,9 @@ def test_partition_of_one_agent(netns_ok, procs: Procs, fleet: str, tmp_path: Pa
         # Seen in both clean-clone rehearsals of the whole suite on 2026-12-17, never when this
         # file runs alone (also with two CPU burners): a neighbour received nothing from anyone
         # for ~10 s while agent 2 was cut off. An open defect (the session note), not a pass.
-        # Not a router blocked by the cut client (tests/test_router_stall.py: it is not, here).
+        # The clean-clone rehearsal of 2026-12-20 04:26 recorded it: 1 s after the cut (agent
+        # 2's lease) the router routed nothing to anyone (agents, plant, recorder, observer) for
+        # 10.08 s; tests/test_router_stall.py met the same stall in that run, never alone.
         # Zenoh's own errors (logged by every process run with RUST_LOG, e.g. RUST_LOG=error)
         # name what closed or blocked which transport: they go with the reason.
         zenoh_errors = [
