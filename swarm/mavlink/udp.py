@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import errno
 import logging
+import math
 import select
 import socket
 import threading
@@ -62,14 +63,40 @@ def check_port_free(connection: str, name: str) -> None:
 
 
 class FixedDestination:
-    """Writes through the link's bound UDP socket to one fixed address (pymavlink's mav.file)."""
+    """Writes through the link's bound UDP socket to one fixed address (pymavlink's mav.file).
+
+    A host name is resolved here, once, not by every sendto: a lookup per datagram costs a DNS
+    query each time and, while the name does not resolve (a container not up yet), can block the
+    reader thread that sends the link's heartbeat for the resolver's timeouts. A name that does
+    not resolve yet is tried again at most once a second; datagrams meanwhile are dropped, as
+    they would be on the way to a vehicle that is not there.
+    """
+
+    RETRY_S = 1.0
 
     def __init__(self, sock: Any, address: tuple[str, int], stats: Any) -> None:
         self._sock = sock
-        self._address = address
+        self._name = address
+        self._address: tuple[str, int] | None = None
+        self._tried = -math.inf
         self._stats = stats
+        self._resolve()
+
+    def _resolve(self) -> None:
+        self._tried = time.monotonic()
+        host, port = self._name
+        try:
+            self._address = (socket.gethostbyname(host), int(port))
+        except OSError:
+            self._address = None
 
     def write(self, buf: bytes) -> None:
+        if self._address is None:
+            if time.monotonic() - self._tried < self.RETRY_S:
+                return
+            self._resolve()
+            if self._address is None:
+                return
         try:
             self._sock.sendto(buf, self._address)
             self._stats.sent += 1
