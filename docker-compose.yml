@@ -11,7 +11,9 @@ x-swarm: &swarm
   depends_on: [router]
   restart: "no"
   # depends_on only orders the starts: the image's entry point waits until the router listens
-  # (a Zenoh client started first would fail at once), then execs the command.
+  # (a Zenoh client started first would fail at once), then execs the command. The MAVLink ends
+  # (agents, plant) also wait until their peers' names resolve (SWARM_WAIT_RESOLVE: UDP into a
+  # name not up yet goes nowhere).
   environment:
     SWARM_WAIT_FOR: "router:7447"
 
@@ -35,6 +37,7 @@ services:
     # After the agents: it resolves agent<i> when it starts (and at 1 Hz), so their containers
     # should already have names on the network.
     depends_on: [router, agent1, agent2, agent3, agent4]
+    environment: {SWARM_WAIT_FOR: "router:7447", SWARM_WAIT_RESOLVE: "agent1,agent2,agent3,agent4"}
     command: ["python", "-m", "sitl_plant", "--vehicles", "4", "--fleet", "demo",
               "--scenario", "scenarios/paper_square.toml", "--gcs-port", "0",
               "--host", "agent{id}",
@@ -42,18 +45,22 @@ services:
 
   agent1:
     <<: *swarm
+    environment: {SWARM_WAIT_FOR: "router:7447", SWARM_WAIT_RESOLVE: "plant"}
     command: ["python", "-m", "agent_proc", "--fleet", "demo", "--id", "1", "--mavlink-out", "plant:14580",
               "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--no-scouting"]
   agent2:
     <<: *swarm
+    environment: {SWARM_WAIT_FOR: "router:7447", SWARM_WAIT_RESOLVE: "plant"}
     command: ["python", "-m", "agent_proc", "--fleet", "demo", "--id", "2", "--mavlink-out", "plant:14581",
               "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--no-scouting"]
   agent3:
     <<: *swarm
+    environment: {SWARM_WAIT_FOR: "router:7447", SWARM_WAIT_RESOLVE: "plant"}
     command: ["python", "-m", "agent_proc", "--fleet", "demo", "--id", "3", "--mavlink-out", "plant:14582",
               "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--no-scouting"]
   agent4:
     <<: *swarm
+    environment: {SWARM_WAIT_FOR: "router:7447", SWARM_WAIT_RESOLVE: "plant"}
     command: ["python", "-m", "agent_proc", "--fleet", "demo", "--id", "4", "--mavlink-out", "plant:14583",
               "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--no-scouting"]
 

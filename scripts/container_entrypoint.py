@@ -1,10 +1,14 @@
-"""The image's entry point: wait until every host:port of $SWARM_WAIT_FOR accepts TCP, then exec
-the service's command (which then runs as PID 1 and handles SIGTERM itself).
+"""The image's entry point: wait until every host:port of $SWARM_WAIT_FOR accepts TCP and every
+name of $SWARM_WAIT_RESOLVE resolves, then exec the service's command (which then runs as PID 1
+and handles SIGTERM itself).
 
 Compose's depends_on only orders the starts: a Zenoh client started before its router is
 listening fails at once ("Unable to connect"), so the swarm services wait for tcp/router:7447
-here. SIGTERM while waiting exits at once: a Python PID 1 without a handler ignores it, and
-`down` would wait out its timeout.
+here. MAVLink is UDP, where nothing can be waited on but the peer's name: an agent whose
+vehicle's name does not resolve yet, or a plant whose agents' names do not, would send into the
+void (measured under podman: agents started before the plant got no telemetry for 30-40 s), so
+they wait for the names (agents: plant; the plant: agent1..4). SIGTERM while waiting exits at
+once: a Python PID 1 without a handler ignores it, and `down` would wait out its timeout.
 """
 
 from __future__ import annotations
@@ -32,17 +36,36 @@ def wait_for(targets: list[str], timeout_s: float) -> str:
     return ""
 
 
+def wait_resolve(names: list[str], timeout_s: float) -> str:
+    """'' once every name resolves, else which one does not (within timeout_s)."""
+    deadline = time.monotonic() + timeout_s
+    for name in names:
+        while True:
+            try:
+                socket.getaddrinfo(name, None, socket.AF_INET)
+                break
+            except OSError as exc:
+                if time.monotonic() >= deadline:
+                    return f"{name} does not resolve within {timeout_s:g} s: {exc}"
+                time.sleep(0.2)
+    return ""
+
+
+def _list(variable: str) -> list[str]:
+    return [t.strip() for t in os.environ.get(variable, "").split(",") if t.strip()]
+
+
 def main(argv: list[str]) -> int:
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     if not argv:
         print("swarm-entrypoint: no command given", file=sys.stderr)
         return 2
-    targets = [t.strip() for t in os.environ.get("SWARM_WAIT_FOR", "").split(",") if t.strip()]
     timeout_s = float(os.environ.get("SWARM_WAIT_TIMEOUT_S", "60"))
-    why = wait_for(targets, timeout_s)
-    if why:
-        print(f"swarm-entrypoint: {why} (SWARM_WAIT_FOR={os.environ['SWARM_WAIT_FOR']})", file=sys.stderr)
-        return 1
+    for variable, wait in (("SWARM_WAIT_FOR", wait_for), ("SWARM_WAIT_RESOLVE", wait_resolve)):
+        why = wait(_list(variable), timeout_s)
+        if why:
+            print(f"swarm-entrypoint: {why} ({variable}={os.environ[variable]})", file=sys.stderr)
+            return 1
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     os.execvp(argv[0], argv)
 
