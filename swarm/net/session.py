@@ -38,6 +38,12 @@ ROUTER_LEASE_MS = 5000
 # router routed nothing to anyone for 10.08 s (two such waits?); tests/router_stall.py did not
 # reproduce it. A face that has not taken a batch for an agent's lease is treated as dead.
 ROUTER_WAIT_BEFORE_CLOSE_US = 1_000_000
+# The router's transmission threads (Zenoh's default: 1 for the whole process). The stalls above
+# stopped the router's keep-alives to every client too (each client then dropped the router at
+# its lease): all of its transmission stood still, which one thread blocked on one dead face's
+# socket or close flush would explain. With several, the others' links keep moving. Unverified
+# against the trigger as the above (it only shows in whole-suite runs): the rehearsal decides.
+ROUTER_TX_THREADS = 4
 
 # Machine-local discovery: multicast scouting on loopback. The group is Zenoh's default.
 _MULTICAST_ADDRESS = "224.0.0.224:7446"
@@ -129,6 +135,7 @@ def zenoh_config(opts: ZenohOptions, *, lease_ms: int | None = None) -> zenoh.Co
             "transport/link/tx/queue/congestion_control/block/wait_before_close",
             json.dumps(ROUTER_WAIT_BEFORE_CLOSE_US),
         )
+        conf.insert_json5("transport/link/tx/threads", json.dumps(ROUTER_TX_THREADS))
     if lease is not None:
         conf.insert_json5("transport/link/tx/lease", json.dumps(int(lease)))
         conf.insert_json5("transport/link/tx/keep_alive", json.dumps(4))
