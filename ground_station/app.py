@@ -128,6 +128,10 @@ class _Out:
         self.err.flush()
 
 
+# How long takeoff waits for agents that acked an upload to report "configured".
+CONFIGURED_WAIT_S = 10.0
+
+
 def check_fleet(
     station: GroundStation, expected: tuple[int, ...], wait_s: float, out: _Out | None = None
 ) -> set[int]:
@@ -203,9 +207,11 @@ def start_mission(
     Refuses (NotConfigured) agents that report no configuration.
     """
     statuses = _wait_statuses(station, ids, 3.0)
-    # Right after an upload the agents' "configured" status may still be on its way: give an
-    # unconfigured agent a moment (it publishes on the transition, and at 2 Hz anyway).
-    deadline = time.monotonic() + 1.5
+    # Right after an upload the agents' "configured" status may still be on its way: an agent
+    # acks from its session's thread and takes the configuration on its next tick, and publishes
+    # the transition then (and at 2 Hz anyway). Give it CONFIGURED_WAIT_S: a loop held up (seen
+    # in containers: a status put blocked ~5 s on a link that had not come up) is still coming.
+    deadline = time.monotonic() + CONFIGURED_WAIT_S
     while True:
         unconfigured = sorted(
             aid for aid in ids if aid in statuses and statuses[aid].state in _UNCONFIGURED
