@@ -339,6 +339,11 @@ class Agent(FleetCommands, LockstepLoop):
         if own is None:
             self.link.send_velocity_body((0.0, 0.0, 0.0))
             return
+        if self.opts.lockstep and phase != "running":
+            # From the take-off on, not only in the law's ticks: the first control tick after t0
+            # must find every publishing neighbour's previous state here, or it would count that
+            # neighbour as not publishing and compute with an older state (seen in CI: one tick).
+            self._await_neighbours(cfg, now)
         if phase == "arming":
             self.link.send_velocity_body((0.0, 0.0, 0.0))
             if now - self._phase_since_ns >= OFFBOARD_STREAM_S * NS_PER_S:
