@@ -7,9 +7,8 @@ dead one too), a commander sending a fleet command every 0.5 s; client 2's cable
 burners and 30 kB statuses at 50 Hz: the healthy clients' longest state gap stays at 40-50 ms
 when this runs alone; in a clean-clone run of the whole suite the router stalled (see below).
 What the cut did cost: the router dropped client 2's routes and liveliness token 3.5 s after the
-cut (its 1 s lease, then 2.5 s of flush into the dead socket: the router's own 10 s lease / 4),
-and client 2's session close timed out after 10 s (exit 1); with the router's 5 s lease
-(swarm.net.session.ROUTER_LEASE_MS) 2.25 s.
+cut (its 1 s lease, then 2.5 s of flush into the dead socket: the router's own 10 s lease / 4);
+a 5 s router lease made it 2.25 s, but the router is back on Zenoh's defaults (swarm.net.session).
 """
 
 from __future__ import annotations
@@ -45,8 +44,12 @@ def test_a_blackholed_client_does_not_stall_the_router(tmp_path: Path):
     assert trial.status_gap_s < 1.0, trial
     assert not trial.slow_puts, trial.slow_puts
     assert trial.commands >= 4 and not trial.commands_missing, trial
-    # The dead client's token went within its lease plus the router's flush (1 + 1.25 s; with
-    # Zenoh's default router lease 1 + 2.5 s).
-    assert all(t is not None and t < 3.0 for t in trial.token_drop_s), trial.token_drop_s
-    # Every process stopped on SIGTERM; the cut one too (it had lost its router by then).
-    assert trial.stop_codes == dict.fromkeys(trial.stop_codes, 0), (trial.stop_codes, trial.stop_s)
+    # The dead client's token went within its lease plus the router's flush (1 + 2.5 s with
+    # Zenoh's default router lease).
+    assert all(t is not None and t < 4.5 for t in trial.token_drop_s), trial.token_drop_s
+    # Every process stopped on SIGTERM. The cut one may report its session close timing out
+    # (exit 1 after Zenoh's 10 s close timeout: with the router's default 10 s lease it had not
+    # yet lost its router when it was stopped).
+    healthy = {k: v for k, v in trial.stop_codes.items() if k != f"c{trial.victim}"}
+    assert healthy == dict.fromkeys(healthy, 0), (trial.stop_codes, trial.stop_s)
+    assert trial.stop_codes.get(f"c{trial.victim}") in (0, 1), (trial.stop_codes, trial.stop_s)

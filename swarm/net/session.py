@@ -20,30 +20,14 @@ import zenoh
 
 from swarm.errors import TransportError
 
-__all__ = ["ZenohOptions", "add_zenoh_args", "zenoh_config", "open_session", "ROUTER_LEASE_MS"]
+__all__ = ["ZenohOptions", "add_zenoh_args", "zenoh_config", "open_session"]
 
-# A router's own lease (Zenoh's default is 10 s). It bounds two things: how long the router's
-# clients take to notice a dead (or stalled) router, and the flush of a closing transport
-# (lease / keep_alive): a client whose link is blackholed is expired after its own lease
-# (agents: 1 s), then its last batches are flushed into the dead socket for lease / 4 before
-# its routes and liveliness token go. With 10 s that took 3.5 s, with 5 s 2.25 s. Not shorter:
-# with 2 s a router stall of 5 s (below) also cost every client its router, and the fleet its
-# liveliness tokens.
-ROUTER_LEASE_MS = 5000
-# How long a router waits for room in a face's queue for a reliable (BLOCK) message before it
-# closes that face's transport (Zenoh's default: 5 s). Upstream reports (eclipse-zenoh/zenoh
-# #1876, #2709) describe that wait in the router's RX threads, routing tables held, so that one
-# dead face with a full queue stops the routing of everyone for as long. A clean-clone run of
-# tests/test_netns.py showed that shape: 1 s after agent 2's cable was cut (its lease) the
-# router routed nothing to anyone for 10.08 s (two such waits?); tests/router_stall.py did not
-# reproduce it. A face that has not taken a batch for an agent's lease is treated as dead.
-ROUTER_WAIT_BEFORE_CLOSE_US = 1_000_000
-# The router's transmission threads (Zenoh's default: 1 for the whole process). The stalls above
-# stopped the router's keep-alives to every client too (each client then dropped the router at
-# its lease): all of its transmission stood still, which one thread blocked on one dead face's
-# socket or close flush would explain. With several, the others' links keep moving. Unverified
-# against the trigger as the above (it only shows in whole-suite runs): the rehearsal decides.
-ROUTER_TX_THREADS = 4
+# The router runs on Zenoh's defaults (lease 10 s, wait_before_close 5 s, one TX thread). Tried on
+# 2026-12-20 against the whole-suite stall of the router after a client is blackholed (the open
+# defect of tests/test_router_stall.py and test_netns' partition 2): a 2 s or 5 s lease, a 1 s
+# wait_before_close and 4 TX threads. None removed the stall (3.8-5 s in the rehearsals), and with
+# them healthy clients lost the router during it (a 2 s lease) or test_netns' first partition
+# failed as well, which it never had on the defaults: back to the defaults.
 
 # Machine-local discovery: multicast scouting on loopback. The group is Zenoh's default.
 _MULTICAST_ADDRESS = "224.0.0.224:7446"
@@ -129,13 +113,6 @@ def zenoh_config(opts: ZenohOptions, *, lease_ms: int | None = None) -> zenoh.Co
         for prio in ("interactive_high", "data_high"):
             conf.insert_json5(f"transport/link/tx/queue/size/{prio}", json.dumps(16))
     lease = lease_ms if lease_ms is not None else opts.lease_ms
-    if opts.mode == "router" and not opts.config_file:
-        lease = ROUTER_LEASE_MS if lease is None else lease
-        conf.insert_json5(
-            "transport/link/tx/queue/congestion_control/block/wait_before_close",
-            json.dumps(ROUTER_WAIT_BEFORE_CLOSE_US),
-        )
-        conf.insert_json5("transport/link/tx/threads", json.dumps(ROUTER_TX_THREADS))
     if lease is not None:
         conf.insert_json5("transport/link/tx/lease", json.dumps(int(lease)))
         conf.insert_json5("transport/link/tx/keep_alive", json.dumps(4))
