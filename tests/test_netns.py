@@ -48,6 +48,8 @@ CONVERGED_M = 0.1  # the launcher's default --converge-tol
 CUT = 2  # the agent whose link is cut: neighbours 1 and 3 (edges 1-2, 2-3); agent 4 is not one
 NEIGHBOURS = (1, 3)
 OTHERS = (4,)
+# A gap in the recorded truth longer than this during a partition is the router stall (above).
+ROUTER_STALL_S = 1.0
 CUT_S = 3.0  # phase 1 of the partition: longer than every timeout at play (0.5 s states, 1 s lease)
 
 
@@ -356,6 +358,15 @@ def _resume_s(watch: Watch, restore_ns: int, end_ns: int) -> tuple[dict[int, flo
     return running, small
 
 
+def _truth_gap_s(truth: list[TruthFrame], since_ns: int, until_ns: int) -> float:
+    """The longest gap between recorded truth frames over [since, until): the plant publishes one
+    every 20 ms and the recorder takes it through the router, so a gap of seconds is the router
+    routing nothing (the open defect: tests/test_router_stall.py)."""
+    stamps = sorted(f.stamp_ns for f in truth if since_ns <= f.stamp_ns < until_ns)
+    edges = [since_ns, *stamps, until_ns]
+    return max(b - a for a, b in zip(edges, edges[1:], strict=False)) / 1e9
+
+
 def _held_still(truth: list[TruthFrame], since_ns: int, until_ns: int) -> float:
     """Max horizontal speed of vehicle CUT over [since, until) from the plant's truth."""
     speeds = [
@@ -474,11 +485,19 @@ def test_partition_of_one_agent(netns_ok, procs: Procs, fleet: str, tmp_path: Pa
         finally:
             procs.close()
     wall_s = time.monotonic() - started
+    _controls, truth = _control_and_truth(mcap, fleet)
+    # The open defect, recognised by its signature and nothing else: the router routed nothing
+    # (no truth reached the recorder) for seconds during a partition. Seen only in whole-suite
+    # clean-clone runs (2026-12-17: partition 2 twice; 2026-12-20: 10.08 s in partition 2, and
+    # with other router settings in partition 1), never when this file runs alone.
+    gaps = {"partition 1": _truth_gap_s(truth, cut1, end1), "partition 2": _truth_gap_s(truth, cut2, end2)}
+    stalled = {k: round(v, 2) for k, v in gaps.items() if v > ROUTER_STALL_S}
+    if stalled:
+        pytest.xfail(f"known: the router routed nothing for {stalled} s (tests/test_router_stall.py)")
     assert ground_code == 130, ground_log[-2000:]  # SIGTERM: it sends stop to the fleet, exits 130
     assert codes == dict.fromkeys(codes, 0), codes
     assert loopback == dict.fromkeys(SERVICES, (0, 0)), loopback
     assert all(min(n) > 300 for n in serial_packets.values()), serial_packets  # MAVLink went there
-    _controls, truth = _control_and_truth(mcap, fleet)
 
     # Phase 1. The neighbours hold naming 2 stale, agent 2 holds (its log: its reports cannot
     # cross the cut), all within 1.5 s; agent 4, no neighbour of 2, flies on.
@@ -504,24 +523,7 @@ def test_partition_of_one_agent(netns_ok, procs: Procs, fleet: str, tmp_path: Pa
     # Phase 2. The vehicle failed safe (one OFFBOARD loss), agent 2 saw it (error), the
     # neighbours held; after the restore agent 2 took off again into OFFBOARD and rejoined the
     # mission with the same t0 (the ground station's rejoin: its liveliness token came back).
-    try:
-        hold2 = _neighbour_hold_s(watch, cut2, restore2)
-    except AssertionError as exc:
-        # Seen in both clean-clone rehearsals of the whole suite on 2026-12-17, never when this
-        # file runs alone (also with two CPU burners): a neighbour received nothing from anyone
-        # for ~10 s while agent 2 was cut off. An open defect (the session note), not a pass.
-        # The clean-clone rehearsal of 2026-12-20 04:26 recorded it: 1 s after the cut (agent
-        # 2's lease) the router routed nothing to anyone (agents, plant, recorder, observer) for
-        # 10.08 s; tests/test_router_stall.py met the same stall in that run, never alone.
-        # Zenoh's own errors (logged by every process run with RUST_LOG, e.g. RUST_LOG=error)
-        # name what closed or blocked which transport: they go with the reason.
-        zenoh_errors = [
-            f"{name}: {line[:200]}"
-            for name in ("router", *(f"agent{i}" for i in AGENTS), "ground", "observer")
-            for line in procs.log(name).splitlines()
-            if "ERROR" in line and "zenoh" in line
-        ]
-        pytest.xfail(f"known: the fleet's Zenoh traffic stalled during partition 2: {exc}; zenoh errors: {zenoh_errors[:10]}")
+    hold2 = _neighbour_hold_s(watch, cut2, restore2)
     assert all(t < 1.5 for t in hold2.values()), hold2
     lines = _log_lines_since(agent_log, "holding:", cut2)
     assert lines and (_log_time_ns(lines[0]) - cut2) / 1e9 < 1.5, agent_log[-3000:]
