@@ -47,7 +47,6 @@ from swarm.messages import (
 )
 from swarm.net import keys, transport
 from swarm.recording import report
-from swarm.recording.report import convergence_failure
 
 __all__ = [
     "FleetHarness",
@@ -55,7 +54,6 @@ __all__ = [
     "formation_metrics",
     "max_edge_errors",
     "stall_intervals",
-    "check_steady_state",
     "plan_configs",
     "design_angular_velocity",
     "edge_list",
@@ -481,36 +479,3 @@ def max_edge_errors(
 
 
 STRICT = os.environ.get("SWARM_STRICT") == "1"  # `make acceptance`: the raw maximum too
-
-
-def check_steady_state(m: FormationMetrics, label: str, tol_m: float = 0.05) -> str:
-    """The acceptance on one run: max |e| < tol_m outside the machine's stalls; inside them no
-    more than the freeze explains (the vehicles flew their last commands); with SWARM_STRICT=1
-    (a quiet machine) the raw maximum < tol_m as well."""
-    text = (
-        f"{label}: steady-state max |e| {m.steady_state_max_abs_error_m:.4f} m outside"
-        f" {100 * m.stall_excluded_fraction:.0f}% of the window after machine stalls (raw"
-        f" {m.raw_steady_state_max_abs_error_m:.4f} m; longest stall {1e3 * m.longest_stall_s:.0f} ms"
-        f" explains {m.freeze_allowance_m:.3f} m), angular velocity {m.angular_velocity_rad_s:.5f}"
-        f" rad/s, side {m.side_kept_m.min():.2f}..{m.side_kept_m.max():.2f} m outside stalls"
-    )
-    print(text)
-    # The judgement of `swarm run` (swarm.recording.report.convergence_failure), on the truth seen here.
-    why = convergence_failure(
-        {
-            "steady_state_max_abs_error_m": m.raw_steady_state_max_abs_error_m,
-            "machine_stalls": {
-                "count": m.machine_stalls,
-                "longest_s": m.longest_stall_s,
-                "excluded_fraction": m.stall_excluded_fraction,
-                "steady_state_max_abs_error_m_outside": m.steady_state_max_abs_error_m,
-                "freeze_allowance_m": m.freeze_allowance_m,
-            },
-        },
-        tol_m,
-    )
-    assert not why, f"{why}; {text}"
-    if STRICT:
-        assert m.raw_steady_state_max_abs_error_m < tol_m and m.stall_excluded_fraction < 0.5, text
-    return text
-
