@@ -18,37 +18,37 @@ import signal
 import socket
 import sys
 import time
+from collections.abc import Callable
+
+
+def _wait(targets: list[str], probe: Callable[[str], object], failing: str, timeout_s: float) -> str:
+    """'' once probe(target) succeeds for every target, else why not (naming the target)."""
+    deadline = time.monotonic() + timeout_s
+    for target in targets:
+        while True:
+            try:
+                probe(target)
+                break
+            except OSError as exc:
+                if time.monotonic() >= deadline:
+                    return f"{target} {failing} within {timeout_s:g} s: {exc}"
+                time.sleep(0.2)
+    return ""
+
+
+def _connect(target: str) -> None:
+    host, _, port = target.rpartition(":")
+    socket.create_connection((host, int(port)), timeout=1.0).close()
 
 
 def wait_for(targets: list[str], timeout_s: float) -> str:
-    """'' once every target accepts a TCP connection, else why not (naming the target)."""
-    deadline = time.monotonic() + timeout_s
-    for target in targets:
-        host, _, port = target.rpartition(":")
-        while True:
-            try:
-                socket.create_connection((host, int(port)), timeout=1.0).close()
-                break
-            except OSError as exc:
-                if time.monotonic() >= deadline:
-                    return f"{target} not reachable within {timeout_s:g} s: {exc}"
-                time.sleep(0.2)
-    return ""
+    """'' once every host:port accepts a TCP connection, else why not."""
+    return _wait(targets, _connect, "not reachable", timeout_s)
 
 
 def wait_resolve(names: list[str], timeout_s: float) -> str:
-    """'' once every name resolves, else which one does not (within timeout_s)."""
-    deadline = time.monotonic() + timeout_s
-    for name in names:
-        while True:
-            try:
-                socket.getaddrinfo(name, None, socket.AF_INET)
-                break
-            except OSError as exc:
-                if time.monotonic() >= deadline:
-                    return f"{name} does not resolve within {timeout_s:g} s: {exc}"
-                time.sleep(0.2)
-    return ""
+    """'' once every name resolves, else which one does not."""
+    return _wait(names, lambda name: socket.getaddrinfo(name, None, socket.AF_INET), "does not resolve", timeout_s)
 
 
 def _list(variable: str) -> list[str]:
