@@ -298,6 +298,10 @@ class Agent(FleetCommands, LockstepLoop):
         return 0
 
     def tick(self, deadline_missed: bool = False) -> None:
+        # The tick's instant, read once: in lockstep the plant steps as soon as every setpoint
+        # of this instant is in, so the clock may already read the next instant once _fly has
+        # sent ours. Scheduled commands fall due by the tick's instant, not by that.
+        tick_ns = self.clock.now_ns()
         self._ticks += 1
         if self.opts.lockstep:
             self._setpoints_at_tick = self.link.setpoints_sent
@@ -310,13 +314,12 @@ class Agent(FleetCommands, LockstepLoop):
             self._vehicle_failed(str(exc))
         self._apply_pending_config()
         for cmd in self.commands.drain():
-            if cmd.at_ns is not None and cmd.at_ns > self.clock.now_ns():
+            if cmd.at_ns is not None and cmd.at_ns > tick_ns:
                 self._schedule(cmd)
             else:
                 self._on_command(cmd)
         if self._scheduled:
-            now = self.clock.now_ns()
-            due = [c for c in self._scheduled if c.at_ns is not None and c.at_ns <= now]
+            due = [c for c in self._scheduled if c.at_ns is not None and c.at_ns <= tick_ns]
             if due:
                 self._scheduled = [c for c in self._scheduled if c not in due]
                 for cmd in due:

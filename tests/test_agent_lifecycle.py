@@ -254,3 +254,66 @@ def test_agent_back_into_the_mission_after_a_vehicle_failure(fleet: str) -> None
         finally:
             agent.stop.set()
             agent.shutdown()
+
+
+class SteppingLink(FakeLink):
+    """A FakeLink on the lockstep plant's terms: the setpoint of an instant is the last one the
+    plant waited for, so it steps at once and the telemetry of the next instant is in before
+    the agent's tick has ended (what a fast plant does to a slow tick)."""
+
+    period_ns = 20_000_000
+
+    def send_velocity_body(self, v) -> None:
+        super().send_velocity_body(v)
+        self.clock.advance_ns(self.period_ns)
+
+
+def test_a_scheduled_stop_falls_due_by_the_tick_instant_not_by_the_clock_after_the_send(fleet: str) -> None:
+    """The control tick at the stop's instant is computed (and reported), then the stop applies:
+    the agent must not take the clock that the plant advanced during the tick for the tick's
+    instant (CI, 2026-12-20: one run lacked agent 1's report at t0 + 20 s, the stop instant)."""
+    import time
+    from pathlib import Path
+
+    from harness import plan_configs
+
+    from agent_proc.agent import Agent, AgentOptions
+    from swarm.clock import ManualClock
+    from swarm.messages import FleetCommand, encode
+    from swarm.net import transport
+
+    square = Path(__file__).resolve().parents[1] / "scenarios" / "paper_square.toml"
+    cfg = plan_configs(square, fleet)[1]
+    clock = ManualClock(time.time_ns() // 20_000_000 * 20_000_000)
+    link = SteppingLink(clock)
+    with transport.open_session() as session:
+        agent = Agent(AgentOptions(fleet=fleet, agent_id=1, mavlink="fake"), session, link, clock=clock)
+        reports: list[int] = []
+        put = agent.control_pub.put
+        agent.control_pub.put = lambda r: (reports.append(r.stamp_ns), put(r))[1]
+        try:
+            assert agent._on_config(encode(cfg)).ok
+            agent.tick()
+            agent._on_command(FleetCommand(cmd_id="takeoff-1", kind="takeoff", issued_ns=clock.now_ns(), targets=[1]))
+            for _ in range(200):
+                link.beat()
+                agent.tick()  # the link's send stepped the clock: no advance here
+                if agent.phase == "ready":
+                    break
+            assert agent.phase == "ready"
+            t0 = clock.now_ns()
+            agent._on_command(FleetCommand(cmd_id="start-1", kind="start", issued_ns=t0, t0_ns=t0, targets=[1]))
+            stop_ns = t0 + 50 * SteppingLink.period_ns
+            agent._schedule(FleetCommand(cmd_id="stop-1", kind="stop", issued_ns=t0, at_ns=stop_ns, targets=[1]))
+            while clock.now_ns() <= stop_ns:
+                link.beat()
+                before = clock.now_ns()
+                agent.tick()
+                if before < stop_ns:
+                    assert agent.phase == "running", (before - t0, agent.phase)
+            assert agent.phase == "stopped"
+            assert reports[-1] == stop_ns  # the stop instant's tick was computed, then the stop
+            assert reports == list(range(t0 + SteppingLink.period_ns, stop_ns + 1, SteppingLink.period_ns))
+        finally:
+            agent.stop.set()
+            agent.shutdown()
