@@ -24,7 +24,9 @@ Steps, each skipped when already done (so a second run reuses everything it can)
 With --kill-agent I the agent's container is `podman kill`ed once the mission time reaches
 --kill-at-s, the recorder is stopped --hold-s later, and the exit code says only whether the run
 and run.mcap were complete (tests/test_compose.py judges the hold from the MCAP); the kill
-instant goes to DIR/compose.json.
+instant goes to DIR/compose.json. With --prepare it does steps 1-4 and exits: `make test` starts
+that in the background when the suite begins (tests/conftest.py), so that on a fresh machine the
+engine and the images are built while the first tests run, not in test_compose's own time.
 """
 
 from __future__ import annotations
@@ -436,6 +438,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--kill-at-s", type=float, default=10.0, metavar="T", help="mission time of the kill")
     parser.add_argument("--hold-s", type=float, default=3.0, metavar="S", help="recording after the kill")
     parser.add_argument("--timeout", type=float, default=240.0, metavar="S", help="for the mission")
+    parser.add_argument("--prepare", action="store_true",
+                        help="steps 1-4 only (engine, base image, wheels, image), then exit: make test"
+                        " starts it in the background at the start of the suite")
     return parser
 
 
@@ -461,6 +466,8 @@ def main(argv: list[str] | None = None) -> int:
         say(f"podman build -t {project_image()}")
         timed("image", build_image)
         say(f"engine, base image, wheels and image ready: {timings}")
+        if args.prepare:
+            return 0
         try:
             t = time.monotonic()
             notes |= run_fleet(args.out, args)

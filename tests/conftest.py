@@ -5,6 +5,7 @@ The helpers behind them live in support.py."""
 from __future__ import annotations
 
 import subprocess
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -19,7 +20,34 @@ from support import (
     lockstep_swarm_run,
     machine_stalled_through,
     new_fleet,
+    start_compose_prepare,
+    stop_compose_prepare,
 )
+
+
+def _container_run(item: pytest.Item) -> bool:
+    return item.path.name == "test_compose.py" and item.get_closest_marker("slow") is not None
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """test_compose's container runs go last, so their background preparation has the whole
+    suite's time."""
+    items.sort(key=_container_run)  # stable: every other test keeps its order
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """When the suite holds test_compose's container runs (not skipped), their preparation
+    (podman, the images: support.start_compose_prepare) starts now, in the background."""
+    runs = [
+        item for item in session.items
+        if _container_run(item) and not any(m.args and m.args[0] for m in item.iter_markers("skipif"))
+    ]
+    if runs and not session.config.option.collectonly:
+        start_compose_prepare(Path(tempfile.mkdtemp(prefix="compose_prepare_")))
+
+
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    stop_compose_prepare()
 
 
 @pytest.fixture

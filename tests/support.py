@@ -15,7 +15,7 @@ import uuid
 from collections.abc import Callable
 from pathlib import Path
 
-from swarm.process import DEFAULT_GRACE_S, Child, ProcessGroup
+from swarm.process import DEFAULT_GRACE_S, Child, ProcessGroup, start, stop_all
 
 __all__ = [
     "REPO",
@@ -23,9 +23,12 @@ __all__ = [
     "Child",
     "Procs",
     "RunResult",
+    "compose_prepared",
     "free_port_base",
     "machine_stalled_through",
     "new_fleet",
+    "start_compose_prepare",
+    "stop_compose_prepare",
     "wait_for",
 ]
 
@@ -109,6 +112,35 @@ def lockstep_swarm_run(scenario: Path, out: Path, duration_s: float, prefix: str
     ]
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=600, cwd=REPO)
     return RunResult(out, proc.returncode, proc.stdout, proc.stderr, fleet)
+
+
+_compose_prepare: Child | None = None
+
+
+def start_compose_prepare(log_dir: Path) -> None:
+    """scripts/compose_test.py --prepare in the background (podman, base image, wheels, image):
+    on a fresh machine that is ~2 minutes, mostly downloads and unpacking, spent while the
+    first tests run. test_compose waits for it (compose_prepared) before its own runs."""
+    global _compose_prepare
+    if _compose_prepare is None:
+        log_dir.mkdir(parents=True, exist_ok=True)
+        _compose_prepare = start(
+            [PY, str(REPO / "scripts" / "compose_test.py"), "--prepare", "--out", str(log_dir)],
+            name="compose-prepare", log=log_dir / "prepare.log", cwd=REPO,
+        )
+
+
+def compose_prepared(timeout_s: float = 900) -> None:
+    """Wait for the background preparation (if the suite started one); fail with its log if it failed."""
+    if _compose_prepare is None:
+        return
+    code = _compose_prepare.wait(timeout_s)
+    assert code == 0, f"compose_test.py --prepare exited {code}:\n{_compose_prepare.log()[-4000:]}"
+
+
+def stop_compose_prepare() -> None:
+    if _compose_prepare is not None and _compose_prepare.alive():
+        stop_all([_compose_prepare])
 
 
 def machine_stalled_through(out: Path) -> bool:

@@ -19,6 +19,7 @@ from pathlib import Path
 import msgspec
 import pytest
 import yaml
+from support import compose_prepared
 
 from agent_proc.__main__ import build_parser as agent_parser
 from ground_station.__main__ import build_parser as ground_parser
@@ -178,6 +179,7 @@ needs_podman = pytest.mark.skipif(bool(_can_run_containers()), reason=_can_run_c
 
 
 def _compose_test(out: Path, *extra: str) -> tuple[int, str]:
+    compose_prepared()  # the engine and images, built in the background since the suite began
     proc = subprocess.run([sys.executable, str(SCRIPT), "--out", str(out), *extra], cwd=REPO,
                           capture_output=True, text=True, timeout=1500)
     log = proc.stdout + proc.stderr
