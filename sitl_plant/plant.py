@@ -41,6 +41,7 @@ from sitl_plant.fleet import Fleet, FleetParams, Mode
 from sitl_plant.initial import grid_positions, initial_conditions
 from sitl_plant.lockstep import LockstepLoop
 from sitl_plant.radio import SO_TIMESTAMPNS, RadioMixin
+from sitl_plant.safety import SafetyWatch
 from swarm.clock import NS_PER_S, SIM_EPOCH_NS, Clock, ManualClock, WallClock
 from swarm.errors import VehicleError
 from swarm.geo import Geodetic
@@ -205,6 +206,7 @@ class Plant(DispatchMixin, RadioMixin):
         self._agent_addr = [(self._resolve(i), cfg.agent_port_base + i - 1) for i in ids]
         self._gcs_addr = (self._resolve(0), cfg.gcs_port) if cfg.gcs_port else None
         self._lockstep: LockstepLoop | None = LockstepLoop(self) if cfg.lockstep else None
+        self.safety = SafetyWatch.from_scenario_path(cfg.scenario)  # the scenario's [safety], judged on the truth
 
     # --- lifecycle -----------------------------------------------------------------------
     def open(self) -> Plant:
@@ -453,6 +455,8 @@ class Plant(DispatchMixin, RadioMixin):
         if not (np.isfinite(fleet.pos).all() and np.isfinite(fleet.vel).all() and np.isfinite(fleet.yaw).all()):
             self.counters.bump("truth_nonfinite")
             return
+        if self.safety is not None and self._t0_ns is not None:
+            self.safety.observe((now - self._t0_ns) / NS_PER_S, fleet.pos)
         # Finiteness is checked above on the arrays, so msgspec's encoder can be used directly
         # (messages.encode would re-walk the frame looking for NaN because t may be null).
         try:
@@ -489,6 +493,7 @@ class Plant(DispatchMixin, RadioMixin):
             "zenoh_drops": self._drops.counts if self._drops is not None else {},
             "t0_ns": self._t0_ns,
             **({"lockstep": self._lockstep.status()} if self._lockstep is not None else {}),
+            **({"safety": self.safety.status()} if self.safety is not None else {}),
         }
 
     def log_status(self) -> None:

@@ -32,6 +32,7 @@ __all__ = [
     "ConfigEdge",
     "PhaseEdge",
     "ConfigPhase",
+    "ConfigSafety",
     "AgentConfig",
     "ConfigAck",
     "FleetCommand",
@@ -262,6 +263,21 @@ class ConfigPhase(_Msg, kw_only=True):
     r_to_m: Vec = []  # morph: ... in the phase's shape, m
 
 
+class ConfigSafety(_Msg, kw_only=True):
+    """One agent's separation guard and geofence (swarm/formation/safety.py), in what the agent
+    measures itself: its neighbours' relative positions, and its own position and altitude
+    relative to its home (LOCAL_POSITION_NED). Every default means "no limit"."""
+
+    min_separation_m: Annotated[float, msgspec.Meta(ge=0)] = 0.0  # 0: no separation guard
+    lookahead_s: Annotated[float, msgspec.Meta(ge=0, le=10)] = 0.0  # hold on what this ahead breaks
+    floor_m: float | None = None  # altitude above home, m
+    ceiling_m: float | None = None
+    north_m: list[float] = []  # [min, max] of the local north (from home), m; [] = none
+    east_m: list[float] = []
+    centre_ned_m: list[float] = []  # [north, east] from home, with radius_m; [] = none
+    radius_m: Annotated[float, msgspec.Meta(gt=0)] | None = None
+
+
 class AgentConfig(_Msg, kw_only=True):
     """What the ground station uploads to one agent: only its own share."""
 
@@ -283,6 +299,7 @@ class AgentConfig(_Msg, kw_only=True):
     hold_lead_s: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.0
     max_speed_m_s: Annotated[float, msgspec.Meta(gt=0)] = 20.0
     phases: list[ConfigPhase] = []  # later phases of the mission, by at_s (none: one phase)
+    safety: ConfigSafety | None = None  # none: no separation guard, no geofence
 
 
 class ConfigAck(_Msg, kw_only=True):

@@ -26,7 +26,10 @@ Frames and conventions
   with z up. Nothing in the agent flips signs: the mirroring is only in where vehicles start.
 
 The command is clipped to config.max_speed_m_s (the law part; the altitude loop has its own
-limit), and `clipped` says so.
+limit), and `clipped` says so. With config.safety the command is then judged by the separation
+guard and the geofence (swarm.formation.safety.guard_reason): the agent holds instead, and says
+why, when flying it would bring a neighbour closer than the limit, or itself outside the fence,
+within the lookahead.
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ import numpy as np
 
 from swarm import geo
 from swarm.errors import DesignError, ScalingError
-from swarm.formation import law, phase_law, scaling
+from swarm.formation import law, phase_law, safety, scaling
 from swarm.messages import (
     AgentConfig,
     AgentState,
@@ -207,7 +210,8 @@ def compute_command(
     A neighbour that is missing, not alive, whose state is unusable (state_problem) or older
     than config.neighbour_timeout_s makes the agent hold; so does its own state being unusable
     or that old. Never raises on bad data: a degenerate geometry (two agents at one point) or a
-    non-finite result holds too, with the reason.
+    non-finite result holds too, with the reason. So does the safety guard (config.safety):
+    "separation: neighbour j ..." or "geofence: ..." (the tick's edges are still reported).
     """
     t_s = (control_ns - t0_ns) / 1e9
     me = config.agent_id
@@ -311,6 +315,14 @@ def compute_command(
         command = np.array([u_cmd[0], u_cmd[1], altitude_command_down_m_s(config, own, at_ns)])
     else:
         command = np.asarray(u_cmd, dtype=float)
+    if config.safety is not None and (guard := _guard(config, own, neighbours, control_ns, phase, command)):
+        return ControlOutput(
+            command_body_m_s=hold_command(config, own, control_ns),
+            edges=edges,
+            holding=True,
+            hold_reason=guard,
+            **common,
+        )
     return ControlOutput(
         command_body_m_s=command,
         edges=edges,
@@ -318,6 +330,29 @@ def compute_command(
         law_body_m_s=np.asarray(u, dtype=float),
         **common,
     )
+
+
+def _guard(
+    config: AgentConfig,
+    own: AgentState,
+    neighbours: Mapping[int, AgentState],
+    control_ns: int,
+    phase: ConfigPhase | None,
+    command_body_m_s: np.ndarray,
+) -> str:
+    """The separation guard and the geofence (swarm.formation.safety) at the control instant,
+    for the command about to be flown: why to hold, or ""."""
+    command_ned = ned_from_body(command_body_m_s, own.yaw_rad)
+    relative = []
+    for other in neighbours_of(config, phase):
+        state = neighbours[other]
+        z = relative_ned_m(own, state, control_ns, config.extrapolate)
+        relative.append((other, z, command_ned - np.asarray(state.velocity_ned_m_s, dtype=float)))
+    local = list(own.position_local_ned_m)
+    if len(local) == 3 and config.extrapolate:
+        age_s = extrapolated_age_s(own, control_ns)
+        local = [p + v * age_s for p, v in zip(local, own.velocity_ned_m_s, strict=True)]
+    return safety.guard_reason(config.safety, relative, local, command_ned)
 
 
 def _finite(value: float) -> bool:
@@ -374,6 +409,8 @@ def check_config(config: AgentConfig, *, fleet: str, agent_id: int) -> str:
             scaling.validate(spec, VALIDATION_HORIZON_S)
         except ScalingError as exc:
             return f"scaling: {exc}"
+    if config.safety is not None and (problem := safety.share_problem(config.safety)):
+        return f"safety: {problem}"
     return phase_law.check_phases(config)
 
 

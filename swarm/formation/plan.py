@@ -3,7 +3,8 @@
 - make_design_record: the whole design, published on swarm/<fleet>/ground/design and recorded.
 - make_agent_configs: one AgentConfig per agent holding ONLY that agent's share: its incident
   edges, with its own side of each parameter (mu_k where it is the tail, mu_tilde_k where it is
-  the head), the gain, the scaling signal and its own altitude.
+  the head), the gain, the scaling signal, its own altitude and its share of [safety] (the
+  fence shifted into its home frame: swarm.formation.safety.agent_share).
 Edge ids are 1-based (position in the scenario's edge list); agent ids are 1-based.
 """
 
@@ -12,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from swarm.formation.design import Design
+from swarm.formation.safety import agent_share
 from swarm.formation.scenario import Scenario, takeoff_altitudes_m
 from swarm.messages import (
     AgentConfig,
@@ -111,6 +113,7 @@ def make_agent_configs(
             hold_lead_s=scenario.effective_hold_lead / scenario.rate_hz,
             altitude_m=float(altitude_m[agent_id - 1]),
             phases=phases.get(agent_id, []),
+            safety=agent_share(scenario.safety, scenario.initial_positions_m[agent_id - 1]),
         )
         for agent_id, edges in shares.items()
     }

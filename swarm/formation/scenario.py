@@ -110,6 +110,7 @@ class _File(_Section):
     initial: _Initial = msgspec.field(default_factory=_Initial)
     agents: _Agents = msgspec.field(default_factory=_Agents)
     phases: list[dict[str, Any]] = []  # validated by swarm.formation.phases
+    safety: dict[str, Any] | None = None  # validated by swarm.formation.safety
 
 
 AUTOPILOTS = ("px4", "ardupilot")
@@ -156,6 +157,7 @@ class Scenario:
     source_toml: str = ""
     path: Path | None = None
     phases: tuple[Any, ...] = ()  # swarm.formation.phases.Phase, after the base (t = 0)
+    safety: Any = None  # swarm.formation.safety.Safety ([safety]), or None: no limits
 
     @property
     def effective_hold_lead(self) -> float:
@@ -445,6 +447,10 @@ def _validate(file: _File, text: str, path: Path | None) -> Scenario:
         from swarm.formation.phases import attach_phases
 
         scenario = attach_phases(scenario, file.phases)
+    if file.safety is not None:
+        from swarm.formation.safety import attach_safety
+
+        scenario = attach_safety(scenario, file.safety)
     return scenario
 
 

@@ -29,6 +29,7 @@ from swarm.formation import scaling
 from swarm.messages import DesignRecord
 from swarm.recording.phase_report import desired_for_pairs, mission_of, phase_lines, phase_section
 from swarm.recording.rundata import RunData, load_run
+from swarm.recording.safety_report import safety_lines, safety_section
 from swarm.recording.timing import lockstep_summary
 
 __all__ = [
@@ -461,6 +462,7 @@ def build_report(
             "truth_frames": int(run.truth_t.size),
             "formation": formation,
             "phases": phase_section(run, mission) if mission is not None else None,
+            "safety": safety_section(run),
             "loop": _loop(run),
             "messages": messages,
             "messages_total": {
@@ -556,6 +558,7 @@ def format_report(rep: dict[str, Any]) -> str:
         ]
     if rep.get("phases"):
         lines += phase_lines(rep["phases"])
+    lines += safety_lines(rep.get("safety"))
     loop = rep["loop"]
     if loop["agents_reporting"]:
         lat, age = loop["latency_ms"], loop["data_age_ms"]
