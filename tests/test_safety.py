@@ -215,12 +215,16 @@ def _tick(share: ConfigSafety | None, own: AgentState, other: AgentState):
     return control.compute_command(_config(own.agent_id, share), own, {other.agent_id: other}, NOW_NS, T0_NS)
 
 
-def test_a_neighbour_closer_than_the_limit_makes_the_agent_hold_and_say_why():
+def test_a_neighbour_inside_the_limit_holds_the_agent_while_closing_and_lets_it_open():
     share = ConfigSafety(min_separation_m=8.0, lookahead_s=0.04)
-    out = _tick(share, _state(1, 0.0), _state(2, 7.5))  # already inside the limit
-    assert out.holding and out.hold_reason == "separation: neighbour 2 at 7.5 m (limit 8 m)"
+    # 7.5 m apart, the neighbour coming at 3 m/s (the law moves agent 1 away at only 2.5 m/s).
+    out = _tick(share, _state(1, 0.0), _state(2, 7.5, vel=(-3.0, 0.0, 0.0)))
+    assert out.holding and out.hold_reason == "separation: neighbour 2 at 7.50 m, 7.48 m in 0.04 s (limit 8 m)"
     assert np.allclose(out.command_body_m_s[:2], 0.0)
     assert out.edges and out.edges[0].measured_m == pytest.approx(7.5, abs=1e-3)  # still reported
+    # The neighbour still: the law opens the distance (7.5 < d* = 10), which is always allowed.
+    opening = _tick(share, _state(1, 0.0), _state(2, 7.5))
+    assert not opening.holding and control.ned_from_body(opening.command_body_m_s, 0.0)[0] < 0.0
 
 
 def test_the_agent_holds_before_the_limit_on_what_the_lookahead_predicts():
@@ -233,7 +237,17 @@ def test_the_agent_holds_before_the_limit_on_what_the_lookahead_predicts():
     # The same distance, the neighbour still: the law pushes apart (8.05 < 10): it flies.
     assert not _tick(share, _state(1, 0.0), _state(2, 8.05)).holding
     # Without a guard the agent flies whatever the distance.
-    assert not _tick(None, _state(1, 0.0), _state(2, 7.5)).holding
+    assert not _tick(None, _state(1, 0.0), _state(2, 7.5, vel=(-3.0, 0.0, 0.0))).holding
+
+
+def test_the_agent_holds_for_a_neighbour_that_may_stop():
+    # With d* = 2 m the law pulls agent 1 after its neighbour at c (d - d*) = 6.1 m/s while the
+    # neighbour flies away at 6 m/s: 8.1 m now and then, but if the neighbour stops this tick
+    # (it may hold), agent 1's command alone reaches 7.86 m within the lookahead.
+    share = ConfigSafety(min_separation_m=8.0, lookahead_s=0.04)
+    cfg = msgspec.structs.replace(_config(1, share), edges=[ConfigEdge(edge=1, tail=1, head=2, d_star_m=2.0, mu=MuComponents())])
+    out = control.compute_command(cfg, _state(1, 0.0), {2: _state(2, 8.1, vel=(6.0, 0.0, 0.0))}, NOW_NS, T0_NS)
+    assert out.holding and out.hold_reason == "separation: neighbour 2 at 8.10 m, 7.86 m in 0.04 s (limit 8 m)"
 
 
 def test_the_agent_counts_its_own_command_in_the_prediction():
@@ -243,7 +257,7 @@ def test_the_agent_counts_its_own_command_in_the_prediction():
     cfg = msgspec.structs.replace(_config(1, share), edges=[ConfigEdge(edge=1, tail=1, head=2, d_star_m=2.0, mu=MuComponents())])
     own, other = _state(1, 0.0), _state(2, 8.2)
     out = control.compute_command(cfg, own, {2: other}, NOW_NS, T0_NS)
-    assert out.holding and out.hold_reason.startswith("separation: neighbour 2 at 8.2 m, 7.9")
+    assert out.holding and out.hold_reason == "separation: neighbour 2 at 8.20 m, 7.95 m in 0.04 s (limit 8 m)"
     far = control.compute_command(cfg, own, {2: _state(2, 8.4)}, NOW_NS, T0_NS)
     assert not far.holding  # 8.4 - 6.4 * 0.04 = 8.14 m: clear
 

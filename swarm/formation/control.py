@@ -347,7 +347,7 @@ def _guard(
     for other in neighbours_of(config, phase):
         state = neighbours[other]
         z = relative_ned_m(own, state, control_ns, config.extrapolate)
-        relative.append((other, z, command_ned - np.asarray(state.velocity_ned_m_s, dtype=float)))
+        relative.append((other, z, np.asarray(state.velocity_ned_m_s, dtype=float)))
     local = list(own.position_local_ned_m)
     if len(local) == 3 and config.extrapolate:
         age_s = extrapolated_age_s(own, control_ns)

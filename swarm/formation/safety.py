@@ -29,11 +29,14 @@ the relative positions of its neighbours in the graph (their states, extrapolate
 law's), their stamped velocities, and its own position and altitude relative to its home
 (LOCAL_POSITION_NED). The fence reaches it in its own home frame (agent_share: the ground station
 shifts the box and the centre by the agent's home in the scenario). It holds when, flying the
-command it is about to send while each neighbour keeps its stamped velocity, a neighbour would
-come closer than min_separation_m, or it would leave the fence, within lookahead_s. Two control
-periods: the command is flown for one period before the next tick can hold, and both ends of an
-edge move (each predicts with its own new command and the other's current velocity; their sum
-covers both commands over one period). Non-neighbours are not guarded by the agents.
+command it is about to send while a neighbour keeps its stamped velocity or stops, that
+neighbour would come closer than min_separation_m (while closing: a command that opens the
+distance is always allowed, so an agent inside the limit can get out), or it would leave the
+fence, within lookahead_s. Two control periods: the command is flown for one period before the
+next tick can hold, and both ends of an edge may fly theirs (each checks its own command alone
+over two periods, so the two together over one period stay clear, to first order; a neighbour
+pushed at its stamped velocity is covered by the other prediction). Non-neighbours are not
+guarded by the agents.
 """
 
 from __future__ import annotations
@@ -353,20 +356,35 @@ def share_problem(share: ConfigSafety) -> str:
     return ""
 
 
+def _closest_ahead(z: np.ndarray, w: np.ndarray, horizon_s: float) -> tuple[float, float]:
+    """(distance, tau) of the closest approach of z + w tau over tau in [0, horizon_s]."""
+    ww = float(w @ w)
+    tau = 0.0 if ww <= 0.0 else min(max(-float(z @ w) / ww, 0.0), horizon_s)
+    return float(np.linalg.norm(z + w * tau)), tau
+
+
 def separation_reason(
-    limit_m: float, lookahead_s: float, neighbour: int, z_ned_m: np.ndarray, w_ned_m_s: np.ndarray
+    limit_m: float,
+    lookahead_s: float,
+    neighbour: int,
+    z_ned_m: np.ndarray,
+    command_ned_m_s: np.ndarray,
+    neighbour_velocity_ned_m_s: np.ndarray,
 ) -> str:
-    """Why to hold for this neighbour ("" if not): z = p_own - p_neighbour now, w = the own
-    command's velocity minus the neighbour's. The closest approach over [0, lookahead_s]."""
+    """Why to hold for this neighbour ("" if not). z = p_own - p_neighbour at the control
+    instant. Two predictions over [0, lookahead_s] with the own command: the neighbour keeps its
+    stamped velocity, or it stops (it may hold this very tick). Hold when either brings the pair
+    closer than the limit while closing; a command that opens the distance is always allowed,
+    so an agent already inside the limit can move out."""
     now = float(np.linalg.norm(z_ned_m))
-    ww = float(w_ned_m_s @ w_ned_m_s)
-    tau = 0.0 if ww <= 0.0 else min(max(-float(z_ned_m @ w_ned_m_s) / ww, 0.0), lookahead_s)
-    ahead = float(np.linalg.norm(z_ned_m + w_ned_m_s * tau))
-    if now < limit_m:
-        return f"separation: neighbour {neighbour} at {now:.3g} m (limit {limit_m:g} m)"
-    if ahead < limit_m:
+    worst, when = math.inf, 0.0
+    for w in (command_ned_m_s - neighbour_velocity_ned_m_s, command_ned_m_s):
+        ahead, tau = _closest_ahead(z_ned_m, w, lookahead_s)
+        if tau > 0.0 and ahead < worst:
+            worst, when = ahead, tau
+    if worst < limit_m:
         return (
-            f"separation: neighbour {neighbour} at {now:.3g} m, {ahead:.3g} m in {tau:.3g} s"
+            f"separation: neighbour {neighbour} at {now:.2f} m, {worst:.2f} m in {when:.2g} s"
             f" (limit {limit_m:g} m)"
         )
     return ""
@@ -380,16 +398,16 @@ def guard_reason(
 ) -> str:
     """Why the agent must hold ("" if it need not).
 
-    relative: (neighbour, z = p_own - p_neighbour, w = own command - neighbour velocity), NED,
-    at the control instant; position_local_ned_m: the own position from home at that instant
+    relative: (neighbour, z = p_own - p_neighbour, the neighbour's velocity), NED, at the
+    control instant; position_local_ned_m: the own position from home at that instant
     ([] if unknown: the fence cannot be judged, and says so); command_ned_m_s: the command about
     to be flown (NED)."""
     if share is None:
         return ""
     reasons = []
     if share.min_separation_m > 0.0:
-        for other, z, w in relative:
-            why = separation_reason(share.min_separation_m, share.lookahead_s, other, z, w)
+        for other, z, v in relative:
+            why = separation_reason(share.min_separation_m, share.lookahead_s, other, z, command_ned_m_s, v)
             if why:
                 reasons.append(why)
     fence = _config_fence(share)
