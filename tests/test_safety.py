@@ -144,6 +144,18 @@ def test_the_fence_refuses_a_desired_motion_that_leaves_it():
     assert _with("[safety.geofence]\nx_m = [-8, 23]\ny_m = [-8, 23]").safety.geofence is not None
 
 
+def test_in_3d_the_fence_judges_each_agents_altitude_above_the_ground():
+    # The tetrahedron flies at agents.altitude_m + z: agent 4 starts at 22.4 m and climbs at 0.2 m/s.
+    text = bundled("tetrahedron_3d").read_text()
+    assert _refused("[safety.geofence]\nceiling_m = 15", text) == (
+        "safety.geofence: agent 4 starts outside the fence: altitude 22.40 m above the ceiling 15 m (initial)"
+    )
+    msg = _refused("[safety.geofence]\nceiling_m = 25", text)
+    assert msg.startswith("safety.geofence: the desired motion takes agent 4 outside the fence at t = 12.5")
+    assert msg.endswith("above the ceiling 25 m")
+    assert _with("[safety.geofence]\nceiling_m = 31\nfloor_m = 2", text).safety.geofence.ceiling_m == 31.0
+
+
 def test_the_bundled_guard_scenario_is_accepted_though_its_convergence_passes_close():
     scn = load_scenario(GUARD)
     assert scn.safety.min_separation_m == 8.0

@@ -27,6 +27,7 @@ from swarm.errors import LaunchError, SwarmError, TransportError
 from swarm.mavlink.conventions import DEFAULT_AGENT_PORT_BASE, DEFAULT_PLANT_PORT_BASE
 from swarm.net import keys, transport
 from swarm.recording.report import convergence_failure
+from swarm.recording.safety_report import safety_lines
 
 __all__ = ["main", "main_demo", "RunPlan", "Child", "plan_commands", "DEFAULT_DEMO_DURATION_S"]
 
@@ -313,6 +314,9 @@ def _summarise(report: dict) -> list[str]:
             f" {_fmt(lockstep.get('real_time_factor'))} (sim {_fmt(lockstep.get('sim_span_s'))} s in wall"
             f" {_fmt(lockstep.get('wall_span_s'))} s)" + (f", dropped vehicles {dropped}" if dropped else "")
         )
+    guard = report.get("safety") or {}
+    if guard.get("limit_m") is not None or guard.get("geofence"):  # a scenario with [safety]
+        lines += safety_lines(guard)
     return lines
 
 
