@@ -123,6 +123,8 @@ class Geofence:
 
 @dataclass(frozen=True)
 class Safety:
+    """A scenario's validated [safety] (Scenario.safety)."""
+
     min_separation_m: float = 0.0  # 0: no limit
     lookahead_s: float = 0.0
     geofence: Geofence | None = None
