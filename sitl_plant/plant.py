@@ -51,6 +51,7 @@ from swarm.mavlink.conventions import (
     DEFAULT_GCS_PORT,
     DEFAULT_PLANT_PORT_BASE,
 )
+from swarm.mavlink.udp import NameCache
 from swarm.messages import FleetCommand, TruthFrame, TruthVehicle
 from swarm.net import keys
 
@@ -203,8 +204,10 @@ class Plant(DispatchMixin, RadioMixin):
         key_of = signing.load_keys(cfg.mavlink_key, ids) if cfg.mavlink_key else {}
         self._signing = [codec.Signing(key_of[i]) if i in key_of else None for i in ids]
         self._packers = [codec.Packer(i, 1, self._signing[i - 1]) for i in ids]
-        self._agent_addr = [(self._resolve(i), cfg.agent_port_base + i - 1) for i in ids]
-        self._gcs_addr = (self._resolve(0), cfg.gcs_port) if cfg.gcs_port else None
+        self._names = NameCache([self._destination(i) for i in (*ids, 0)])
+        self._agent_addr = [(None, cfg.agent_port_base + i - 1) for i in ids]
+        self._gcs_addr = (None, cfg.gcs_port) if cfg.gcs_port else None
+        self._refresh_destinations()
         self._lockstep: LockstepLoop | None = LockstepLoop(self) if cfg.lockstep else None
         self.safety = SafetyWatch.from_scenario_path(cfg.scenario)  # the scenario's [safety], judged on the truth
 
@@ -276,6 +279,7 @@ class Plant(DispatchMixin, RadioMixin):
         for s in self._socks:
             s.close()
         self._socks = []
+        self._names.close()
 
     def __enter__(self) -> Plant:
         return self.open()

@@ -21,6 +21,7 @@ from swarm.clock import NS_PER_S
 from swarm.errors import VehicleError
 from swarm.geo import ned_to_geodetic
 from swarm.mavlink import codec
+from swarm.mavlink.udp import NameCache
 
 __all__ = ["RadioMixin", "arrival_ns", "SO_TIMESTAMPNS", "TELEMETRY_IDS"]
 
@@ -66,8 +67,9 @@ class RadioMixin:
     _socks: list[socket.socket]
     _stamped: bool
     _packers: list[codec.Packer]
-    _agent_addr: list[tuple[str, int]]
-    _gcs_addr: tuple[str, int] | None
+    _agent_addr: list[tuple[str | None, int]]  # None: the name has not resolved yet (nothing sent)
+    _gcs_addr: tuple[str | None, int] | None
+    _names: NameCache
 
     # --- receiving -------------------------------------------------------------------
     def _read(self, i: int) -> list[tuple[int, bytes, tuple[str, int]]]:
@@ -96,7 +98,9 @@ class RadioMixin:
         return out
 
     # --- sending -------------------------------------------------------------------------
-    def _sendto(self, i: int, data: bytes, addr: tuple[str, int]) -> None:
+    def _sendto(self, i: int, data: bytes, addr: tuple[str | None, int]) -> None:
+        if addr[0] is None:
+            return  # its name has not resolved yet: as if the vehicle's agent were not there
         try:
             self._socks[i].sendto(data, addr)
         except (BlockingIOError, InterruptedError):
@@ -105,7 +109,7 @@ class RadioMixin:
             self.counters.bump("tx_errors")
             _log.debug("vehicle %d: sendto %s: %r", i + 1, addr, exc)
 
-    def _send_to(self, i: int, frames: list[bytes], addr: tuple[str, int]) -> None:
+    def _send_to(self, i: int, frames: list[bytes], addr: tuple[str | None, int]) -> None:
         if self.cfg.bundle:
             if frames:
                 self._sendto(i, b"".join(frames), addr)
@@ -126,23 +130,20 @@ class RadioMixin:
         if requester != self._agent_addr[i] and requester != self._gcs_addr:
             self._send_to(i, [frame], requester)
 
-    def _resolve(self, vehicle_id: int) -> str:
-        """The destination of a vehicle's agent: --host, where '{id}' becomes the vehicle id
-        (e.g. 'agent{id}' in docker-compose). Names are resolved here, not on every send; a
-        name that does not resolve yet (its container is not up) is retried at 1 Hz."""
+    def _destination(self, vehicle_id: int) -> str:
+        """The host of a vehicle's agent (0: the ground station): --host, where '{id}' becomes
+        the vehicle id (e.g. 'agent{id}' in docker-compose)."""
         name = self.cfg.host.replace("{id}", str(vehicle_id)) if vehicle_id else self.cfg.host
-        if "{id}" in name:
-            name = "127.0.0.1"  # the ground-station port of a per-agent pattern: loopback
-        try:
-            return socket.gethostbyname(name)
-        except OSError:
-            return name
+        return "127.0.0.1" if "{id}" in name else name  # a per-agent pattern's ground station: loopback
 
     def _refresh_destinations(self) -> None:
-        if "{id}" not in self.cfg.host and self.cfg.host.replace(".", "").isdigit():
-            return
-        ports = [port for _host, port in self._agent_addr]
-        self._agent_addr = [(self._resolve(i + 1), port) for i, port in enumerate(ports)]
+        """The latest addresses of the destinations' names (self._names resolves them in its own
+        thread: no lookup ever blocks this loop)."""
+        names = self._names
+        self._agent_addr = [(names.lookup(self._destination(i + 1)), port)
+                            for i, (_host, port) in enumerate(self._agent_addr)]
+        if self._gcs_addr is not None:
+            self._gcs_addr = (names.lookup(self._destination(0)), self._gcs_addr[1])
 
     def _send_slow(self, now: int) -> None:
         self._refresh_destinations()
@@ -215,16 +216,15 @@ class RadioMixin:
                 frames.append(frame(_ID_ATTITUDE, _CRC_ATTITUDE, pack_a(tb, 0.0, 0.0, yaw[i], 0.0, 0.0, yaw_rate[i]), now))
             sock = socks[i]
             try:
+                dest = [a for a in (agent_addr[i], gcs) if a is not None and a[0] is not None]
                 if bundle:
                     data = b"".join(frames)
-                    sock.sendto(data, agent_addr[i])
-                    if gcs is not None:
-                        sock.sendto(data, gcs)
+                    for a in dest:
+                        sock.sendto(data, a)
                 else:
                     for data in frames:
-                        sock.sendto(data, agent_addr[i])
-                        if gcs is not None:
-                            sock.sendto(data, gcs)
+                        for a in dest:
+                            sock.sendto(data, a)
             except (BlockingIOError, InterruptedError):
                 self.counters.bump("tx_dropped")
             except OSError:

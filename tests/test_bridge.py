@@ -435,3 +435,26 @@ def test_signing(procs, tmp_path):
         unsigned.wait_heartbeat(timeout_s=10)
         with pytest.raises(VehicleError, match="vehicle 3 did not acknowledge MAV_CMD_COMPONENT_ARM_DISARM"):
             unsigned.arm(timeout_s=0.3, retries=1)
+
+
+def test_name_cache_answers_without_a_lookup_on_the_callers_thread():
+    """The plant's destinations (swarm.mavlink.udp.NameCache): IP literals at once and no thread,
+    names from a background thread, a name that does not resolve is None (nothing is sent to
+    it), never a host name handed to sendto (which would look it up per datagram)."""
+    from swarm.mavlink.udp import NameCache
+
+    literal = NameCache(["127.0.0.1", "10.89.0.4"])
+    try:
+        assert literal.lookup("127.0.0.1") == "127.0.0.1" and literal.lookup("10.89.0.4") == "10.89.0.4"
+        assert literal._thread is None
+    finally:
+        literal.close()
+    names = NameCache(["localhost", "no-such-agent.invalid"], period_s=0.05)
+    try:
+        assert names.lookup("localhost") == "127.0.0.1"
+        assert names.lookup("no-such-agent.invalid") is None
+        assert names.lookup("never-asked") is None
+        assert names._thread is not None and names._thread.is_alive()
+    finally:
+        names.close()
+    assert names._thread is None

@@ -29,7 +29,7 @@ from typing import Any
 from swarm.clock import Clock
 from swarm.errors import VehicleError
 
-__all__ = ["UdpEndpoint", "FixedDestination", "check_port_free", "RCVBUF_BYTES", "BATCH"]
+__all__ = ["UdpEndpoint", "FixedDestination", "NameCache", "check_port_free", "RCVBUF_BYTES", "BATCH"]
 
 _log = logging.getLogger(__name__)
 
@@ -60,6 +60,56 @@ def check_port_free(connection: str, name: str) -> None:
         ) from None
     finally:
         probe.close()
+
+
+def _literal_ip(name: str) -> bool:
+    try:
+        socket.inet_aton(name)
+        return name.count(".") == 3
+    except OSError:
+        return False
+
+
+class NameCache:
+    """Host names resolved off the sending thread (the plant's destinations, e.g. 'agent3' in
+    docker-compose): `lookup` never blocks, it answers the latest address a daemon thread got,
+    or None while a name never resolved. The thread looks every name up again each period_s,
+    so a container that came back with a new address is followed; a lookup that fails keeps
+    the last good address (a container going away must not cost the sender the resolver's
+    timeouts, which hold a SIGTERM'd plant past its grace: seen in make test, exit 137).
+    IP literals are answered at once and start no thread."""
+
+    def __init__(self, names: list[str], period_s: float = 1.0) -> None:
+        self._period_s = period_s
+        self._addr: dict[str, str | None] = {n: (n if _literal_ip(n) else None) for n in names}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._pending = [n for n, a in self._addr.items() if a is None]
+        for name in self._pending:  # one try now: names are usually up by the time we start
+            self._resolve(name)
+        if self._pending:
+            self._thread = threading.Thread(target=self._run, name="name-cache", daemon=True)
+            self._thread.start()
+
+    def _resolve(self, name: str) -> None:
+        try:
+            self._addr[name] = socket.gethostbyname(name)
+        except OSError:
+            pass  # keep the last good address (or None)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._period_s):
+            for name in self._pending:
+                self._resolve(name)
+
+    def lookup(self, name: str) -> str | None:
+        return self._addr.get(name)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(1.0)
+            self._thread = None
 
 
 class FixedDestination:
