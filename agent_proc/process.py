@@ -56,6 +56,7 @@ def run(
         clock = LockstepClock(stop) if opts.lockstep else WallClock()
     link_clock = WallClock() if isinstance(clock, LockstepClock) else clock
     keys.validate_fleet(opts.fleet)
+    started = time.monotonic()
     with (
         transport.open_session(opts.zenoh, lease_ms=transport.AGENT_LEASE_MS) as session,
         contextlib.ExitStack() as early,
@@ -69,6 +70,7 @@ def run(
                 AgentStatus(agent_id=opts.agent_id, stamp_ns=clock.now_ns(), state=state, last_error=error)  # type: ignore[arg-type]
             )
 
+        session_s = time.monotonic() - started
         early_status("starting")
         link = VehicleLink(
             opts.mavlink,
@@ -91,9 +93,10 @@ def run(
                 return 1
             vs = link.state()
             _log.info(
-                "vehicle %s connected on %s: %s, %s, position from %s",
+                "vehicle %s connected on %s: %s, %s, position from %s (%.1f s after the start, the"
+                " Zenoh session took %.1f s)",
                 link.system_id, opts.mavlink, "armed" if link.armed else "disarmed", link.mode_name,
-                vs.geodetic_source if vs else "?",
+                vs.geodetic_source if vs else "?", time.monotonic() - started, session_s,
             )
             early.close()  # from here on the Agent publishes the status
             with Agent(opts, session, link, clock=clock, stop=stop) as agent:

@@ -62,10 +62,15 @@ def main(argv: list[str]) -> int:
         return 2
     timeout_s = float(os.environ.get("SWARM_WAIT_TIMEOUT_S", "60"))
     for variable, wait in (("SWARM_WAIT_FOR", wait_for), ("SWARM_WAIT_RESOLVE", wait_resolve)):
+        started = time.monotonic()
         why = wait(_list(variable), timeout_s)
         if why:
             print(f"swarm-entrypoint: {why} ({variable}={os.environ[variable]})", file=sys.stderr)
             return 1
+        waited_s = time.monotonic() - started
+        if waited_s > 0.5:  # in the container's log: where a slow start went
+            print(f"swarm-entrypoint: waited {waited_s:.1f} s for {variable}={os.environ[variable]}",
+                  file=sys.stderr, flush=True)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     os.execvp(argv[0], argv)
 
