@@ -157,12 +157,11 @@ class Agent(FleetCommands, LockstepLoop):
             )
             self.state_pub = self.states.publisher
             # Lockstep: nothing may be dropped (the record of a deterministic run is complete).
-            control_pub = transport.ReliablePublisher if opts.lockstep else transport.StatePublisher
+            control_pub = transport.BlockingPublisher if opts.lockstep else transport.StatePublisher
             self.control_pub = keep(control_pub(session, keys.agent_control(f, me)))
-            self.status_pub = keep(transport.ReliablePublisher(session, keys.agent_status(f, me)))
-            self.config_pub = keep(
-                transport.ReliablePublisher(session, keys.agent_config_active(f, me))
-            )
+            reliable = transport.BlockingPublisher if opts.lockstep else transport.ReliablePublisher
+            self.status_pub = keep(reliable(session, keys.agent_status(f, me)))
+            self.config_pub = keep(reliable(session, keys.agent_config_active(f, me)))
             self.commands = keep(transport.CommandListener(session, f, me, self.counter))
             self.liveliness = keep(transport.LivelinessWatcher(session, f, "agent"))
             self.token = keep(transport.declare_alive(session, f, "agent", me))

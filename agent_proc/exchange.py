@@ -52,7 +52,7 @@ class StateExchange:
         self._lock = threading.Lock()
         self._own: AgentState | None = None
         self._fresh = False  # published since the last tick
-        publisher = transport.ReliablePublisher if reliable else transport.StatePublisher
+        publisher = transport.BlockingPublisher if reliable else transport.StatePublisher
         self.publisher = publisher(session, keys.agent_state(fleet, agent_id))
 
     # --- own state (MAVLink reader thread and tick) ----------------------------------------

@@ -51,7 +51,7 @@ with transport.open_session() as s:
     time.sleep(0.5)
     ids = range(first, first + count)
     states = {i: transport.StatePublisher(s, keys.agent_state(fleet, i)) for i in ids}
-    controls = {i: transport.ReliablePublisher(s, keys.agent_control(fleet, i)) for i in ids}
+    controls = {i: transport.BlockingPublisher(s, keys.agent_control(fleet, i)) for i in ids}
     print("ready", flush=True)
     period = 1.0 / rate
     start = nxt = time.monotonic()

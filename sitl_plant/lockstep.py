@@ -181,10 +181,10 @@ class LockstepLoop:
 
         # Lockstep records must be complete: truth and clock go reliably (blocking on
         # congestion only delays sim time), not best effort as in real time.
-        self._clock_pub = transport.ReliablePublisher(plant._session, keys.sim_clock(plant.cfg.fleet))
+        self._clock_pub = transport.BlockingPublisher(plant._session, keys.sim_clock(plant.cfg.fleet))
         if plant._truth_pub is not None:
             plant._truth_pub.close()
-            plant._truth_pub = transport.ReliablePublisher(plant._session, keys.plant_truth(plant.cfg.fleet))
+            plant._truth_pub = transport.BlockingPublisher(plant._session, keys.plant_truth(plant.cfg.fleet))
         self._alive = transport.LivelinessWatcher(plant._session, plant.cfg.fleet, "agent")
 
     def _close(self) -> None:

@@ -5,7 +5,7 @@
 
 Like an agent on the wire, without a vehicle: a liveliness token and a watcher of the agents'
 tokens; states (StatePublisher) at --state-hz; a status (the agents' own status publisher, or a
-BLOCK ReliablePublisher with --status-qos block) at --status-hz; subscribers to every agent's
+BlockingPublisher with --status-qos block) at --status-hz; subscribers to every agent's
 state and status and to the fleet's commands, acknowledged as agents do. With --commander it
 publishes no state: it sends a fleet command (send_command, as the ground station) every
 0.5 s to the agents alive and counts the acks.
@@ -37,7 +37,7 @@ SLOW_PUT_S = 0.05
 def _status_publisher(session, fleet: str, ident: int, qos: str):
     key = keys.agent_status(fleet, ident)
     if qos == "block":
-        return transport.ReliablePublisher(session, key)
+        return transport.BlockingPublisher(session, key)
     # What the agents publish their status with.
     return getattr(transport, "StatusPublisher", transport.ReliablePublisher)(session, key)
 

@@ -130,7 +130,7 @@ def fleet_main(argv: list[str]) -> int:
             # burst, and a best-effort burst may be dropped at the sender's queue (the recorder
             # counts such a loss as a gap, but these tests want a complete recording).
             if key not in pubs:
-                pubs[key] = transport.ReliablePublisher(session, key)
+                pubs[key] = transport.BlockingPublisher(session, key)
             pubs[key].put(msg)
             counts[key] = counts.get(key, 0) + 1
 

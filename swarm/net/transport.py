@@ -49,6 +49,7 @@ __all__ = [
     "DropCounter",
     "StatePublisher",
     "ReliablePublisher",
+    "BlockingPublisher",
     "ReplayPublisher",
     "RawSubscriber",
     "LatestCache",
@@ -154,16 +155,28 @@ class StatePublisher(_Publisher):
 
 
 class ReliablePublisher(_Publisher):
-    """Reliable, blocks on congestion: commands, acks, status, design."""
+    """Reliable, dropped on congestion (commands, acks, status, design in real time): on a link
+    that died without a FIN (out of radio range) a message is dropped after wait_before_drop
+    (1 ms). A BLOCK one would block the put, and every router forwarding it, up to
+    wait_before_close (5 s) each: a router pushing non-droppable messages to a dead transport
+    starves its RX workers (eclipse-zenoh/zenoh#1876, tests/test_router_stall.py). What rides
+    here is retried until acked (commands) or repeated every second (statuses)."""
 
-    def __init__(self, session: zenoh.Session, key: str) -> None:
+    def __init__(self, session: zenoh.Session, key: str, block: bool = False) -> None:
         super().__init__(
             session,
             key,
-            congestion_control=zenoh.CongestionControl.BLOCK,
+            congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
             priority=zenoh.Priority.DATA_HIGH,
             reliability=zenoh.Reliability.RELIABLE,
         )
+
+
+class BlockingPublisher(ReliablePublisher):
+    """Reliable, blocks on congestion: lockstep, where nothing may be dropped."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        super().__init__(session, key, block=True)
 
 
 class ReplayPublisher(_Publisher):
