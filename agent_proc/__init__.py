@@ -1,12 +1,42 @@
 """The per-agent process: `run(AgentOptions) -> int` (agent_proc.process) is its typed entry;
 `swarm-agent` / `python -m agent_proc` (agent_proc.__main__) only parses the command line.
 
-The names are loaded on first use, so `python -m agent_proc` sets the agent's environment
-(agent_proc.__main__.AGENT_ENVIRONMENT) before numpy, zenoh or pymavlink are imported."""
+The names are loaded on first use, so the agent's two entry points (`python -m agent_proc` and
+`swarm-agent`, i.e. `main` here) set the agent's environment (AGENT_ENVIRONMENT) before numpy,
+zenoh or pymavlink are imported. Importing agent_proc or agent_proc.__main__ changes nothing in
+the importer's environment: a test or launcher that imports them for their parser must not hand
+the agent's one-worker Zenoh runtime to every process it starts next (a router on that runtime
+stalls the whole fleet when one client is blackholed: tests/test_router_stall.py)."""
 
+import os
 from typing import Any
 
-__all__ = ["AgentOptions", "run"]
+__all__ = ["AGENT_ENVIRONMENT", "AgentOptions", "main", "run", "set_agent_environment"]
+
+# Read once, when numpy and pymavlink are first imported and when the first Zenoh session opens:
+# one OpenBLAS thread (the agent's vectors have 2-3 elements), Zenoh's runtimes handed over to one
+# worker thread (an agent has a handful of keys), and pymavlink's `common` dialect (all the link
+# uses) instead of the `all` dialect mavutil loads by default. The environment still wins.
+AGENT_ENVIRONMENT = {
+    "OPENBLAS_NUM_THREADS": "1",
+    "ZENOH_RUNTIME": "(app:(worker_threads:1),acc:(handover:app),tx:(handover:app),"
+    "rx:(handover:app),net:(handover:app))",
+    "MAVLINK_DIALECT": "common",
+}
+
+
+def set_agent_environment() -> None:
+    """The agent's environment, for this process only (setdefault: what is set already wins)."""
+    for name, value in AGENT_ENVIRONMENT.items():
+        os.environ.setdefault(name, value)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`swarm-agent`: the agent's environment, then agent_proc.__main__.main."""
+    set_agent_environment()
+    from agent_proc.__main__ import main as cli_main
+
+    return cli_main(argv)
 
 
 def __getattr__(name: str) -> Any:

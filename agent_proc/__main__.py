@@ -12,20 +12,10 @@ pymavlink connection string is used as is; then --mavlink-out pins the replies t
 
 from __future__ import annotations
 
-import os
+if __name__ == "__main__":  # `python -m agent_proc`; `swarm-agent` is agent_proc.main
+    from agent_proc import set_agent_environment
 
-# Read once, when numpy, zenoh and pymavlink are first imported (so before any of them): one
-# OpenBLAS thread (the agent's vectors have 2-3 elements), Zenoh's runtimes handed over to one
-# worker thread (an agent has a handful of keys), and pymavlink's `common` dialect (all the link
-# uses) instead of the `all` dialect mavutil loads by default. The environment still wins.
-AGENT_ENVIRONMENT = {
-    "OPENBLAS_NUM_THREADS": "1",
-    "ZENOH_RUNTIME": "(app:(worker_threads:1),acc:(handover:app),tx:(handover:app),"
-    "rx:(handover:app),net:(handover:app))",
-    "MAVLINK_DIALECT": "common",
-}
-for _name, _value in AGENT_ENVIRONMENT.items():
-    os.environ.setdefault(_name, _value)
+    set_agent_environment()
 
 import argparse  # noqa: E402
 import logging  # noqa: E402

@@ -39,10 +39,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from netns import Topology  # noqa: E402
 from support import PY, REPO, Procs, new_fleet, wait_for  # noqa: E402
 
-# The agents' own runtime (agent_proc/__main__.py AGENT_ENVIRONMENT): one Zenoh worker thread.
-AGENT_RUNTIME = (
-    "(app:(worker_threads:1),acc:(handover:app),tx:(handover:app),rx:(handover:app),net:(handover:app))"
-)
+from agent_proc import AGENT_ENVIRONMENT  # noqa: E402
+
+# The agents' own runtime (agent_proc.AGENT_ENVIRONMENT): one Zenoh worker thread.
+AGENT_RUNTIME = AGENT_ENVIRONMENT["ZENOH_RUNTIME"]
 NS = 1_000_000_000
 _ROUTER = (
     "import sys, zenoh; zenoh.init_log_from_env_or('error');"

@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import pytest
 
+from agent_proc import AGENT_ENVIRONMENT
 from agent_proc.__main__ import build_parser, options_from_args
 from agent_proc.lifecycle import refusal
 from swarm.errors import SwarmError
@@ -317,3 +322,40 @@ def test_a_scheduled_stop_falls_due_by_the_tick_instant_not_by_the_clock_after_t
         finally:
             agent.stop.set()
             agent.shutdown()
+
+
+_ENTRY_ENV = """
+import os, runpy, sys
+which = sys.argv[1]
+if which == "import":  # what a launcher or a test does for the parser
+    import agent_proc.__main__
+elif which == "python -m":
+    sys.argv = ["agent_proc", "--help"]
+    try:
+        runpy.run_module("agent_proc", run_name="__main__")
+    except SystemExit:
+        pass
+elif which == "swarm-agent":
+    import agent_proc
+    try:
+        agent_proc.main(["--help"])
+    except SystemExit:
+        pass
+import agent_proc
+print(sorted(k for k, v in agent_proc.AGENT_ENVIRONMENT.items() if os.environ.get(k) == v))
+"""
+
+
+@pytest.mark.parametrize("which", ["import", "python -m", "swarm-agent"])
+def test_only_the_agents_entry_points_take_the_agents_environment(which):
+    """Importing agent_proc.__main__ (for its parser, as tests and launchers do) leaves the
+    importer's environment alone: it once set the agent's one-worker Zenoh runtime in pytest's
+    own environment, so every router the suite started next ran on it, and a router on one
+    worker routes nothing while it pushes into a blackholed client (tests/test_router_stall.py).
+    `python -m agent_proc` and `swarm-agent` (agent_proc.main) still set it for themselves."""
+    env = {k: v for k, v in os.environ.items() if k not in AGENT_ENVIRONMENT}
+    proc = subprocess.run([sys.executable, "-c", _ENTRY_ENV, which], env=env, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    expected = [] if which == "import" else sorted(AGENT_ENVIRONMENT)
+    assert proc.stdout.split("\n")[-2] == repr(expected), proc.stdout
