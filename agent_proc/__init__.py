@@ -14,12 +14,17 @@ from typing import Any
 __all__ = ["AGENT_ENVIRONMENT", "AgentOptions", "main", "run", "set_agent_environment"]
 
 # Read once, when numpy and pymavlink are first imported and when the first Zenoh session opens:
-# one OpenBLAS thread (the agent's vectors have 2-3 elements), Zenoh's runtimes handed over to one
-# worker thread (an agent has a handful of keys), and pymavlink's `common` dialect (all the link
-# uses) instead of the `all` dialect mavutil loads by default. The environment still wins.
+# one OpenBLAS thread (the agent's vectors have 2-3 elements), two Zenoh worker threads (an agent
+# has a handful of keys: acc, rx and net handed over to app) and pymavlink's `common` dialect (all
+# the link uses) instead of the `all` dialect mavutil loads by default. The environment still wins.
+# TX has a worker of its own: closing a transport whose peer vanished without a FIN (out of
+# radio range, a cut cable) flushes into the dead socket for seconds on the TX runtime, and with
+# TX handed over to app that held the session's only worker, so nothing was received or sent,
+# keep-alives included (tests/router_stall.py with this runtime's old value in a router: 2.52 s
+# routing nothing in each of 3 trials; with TX on its own worker 0.04 s, as on Zenoh's defaults).
 AGENT_ENVIRONMENT = {
     "OPENBLAS_NUM_THREADS": "1",
-    "ZENOH_RUNTIME": "(app:(worker_threads:1),acc:(handover:app),tx:(handover:app),"
+    "ZENOH_RUNTIME": "(app:(worker_threads:1),acc:(handover:app),tx:(worker_threads:1),"
     "rx:(handover:app),net:(handover:app))",
     "MAVLINK_DIALECT": "common",
 }

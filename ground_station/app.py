@@ -128,6 +128,9 @@ class _Out:
         self.err.flush()
 
 
+# How long the fleet check lets the set of live agents hold still before it names the extras.
+EXTRAS_SETTLE_S = 1.0
+
 # How long takeoff waits for agents that acked an upload to report "configured".
 CONFIGURED_WAIT_S = 10.0
 
@@ -135,8 +138,15 @@ CONFIGURED_WAIT_S = 10.0
 def check_fleet(
     station: GroundStation, expected: tuple[int, ...], wait_s: float, out: _Out | None = None
 ) -> set[int]:
-    """Every scenario agent must be alive (waits up to wait_s); extras are reported only."""
+    """Every scenario agent must be alive (waits up to wait_s); extras are reported only.
+
+    Once every scenario agent is alive, the set must also hold still for EXTRAS_SETTLE_S before
+    the extras are named: a fresh session learns each peer's token as it connects to that peer,
+    one after the other, so the scenario's agents can all be there before agent N+1 is (seen
+    in a clean-clone run: an upload of agents 1-3 did not note the live agent 4)."""
     alive = station.wait_for_agents(expected, wait_s)
+    if set(expected) <= alive and out is not None:
+        alive = station.discover_agents(3 * EXTRAS_SETTLE_S, settle_s=EXTRAS_SETTLE_S)
     match = match_fleet(expected, alive)
     if out is not None:
         for note in match.notes(station.fleet):

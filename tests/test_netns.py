@@ -486,14 +486,13 @@ def test_partition_of_one_agent(netns_ok, procs: Procs, fleet: str, tmp_path: Pa
             procs.close()
     wall_s = time.monotonic() - started
     _controls, truth = _control_and_truth(mcap, fleet)
-    # The open defect, recognised by its signature and nothing else: the router routed nothing
-    # (no truth reached the recorder) for seconds during a partition. Seen only in whole-suite
-    # clean-clone runs (2026-12-17: partition 2 twice; 2026-12-20: 10.08 s in partition 2, and
-    # with other router settings in partition 1), never when this file runs alone.
+    # The router routes on through both partitions: truth reached the recorder (through the
+    # router) with no gap over ROUTER_STALL_S. It once did not, in whole-suite runs only (10 s):
+    # the router had inherited the agent's one-worker Zenoh runtime from pytest's environment
+    # (tests/test_router_stall.py).
     gaps = {"partition 1": _truth_gap_s(truth, cut1, end1), "partition 2": _truth_gap_s(truth, cut2, end2)}
     stalled = {k: round(v, 2) for k, v in gaps.items() if v > ROUTER_STALL_S}
-    if stalled:
-        pytest.xfail(f"known: the router routed nothing for {stalled} s (tests/test_router_stall.py)")
+    assert not stalled, f"the router routed nothing for {stalled} s"
     assert ground_code == 130, ground_log[-2000:]  # SIGTERM: it sends stop to the fleet, exits 130
     assert codes == dict.fromkeys(codes, 0), codes
     assert loopback == dict.fromkeys(SERVICES, (0, 0)), loopback

@@ -22,12 +22,11 @@ from swarm.errors import TransportError
 
 __all__ = ["ZenohOptions", "add_zenoh_args", "zenoh_config", "open_session"]
 
-# The router runs on Zenoh's defaults (lease 10 s, wait_before_close 5 s, one TX thread). Tried on
-# 2026-12-20 against the whole-suite stall of the router after a client is blackholed (the open
-# defect of tests/test_router_stall.py and test_netns' partition 2): a 2 s or 5 s lease, a 1 s
-# wait_before_close and 4 TX threads. None removed the stall (3.8-5 s in the rehearsals), and with
-# them healthy clients lost the router during it (a 2 s lease) or test_netns' first partition
-# failed as well, which it never had on the defaults: back to the defaults.
+# The router runs on Zenoh's defaults (lease 10 s, wait_before_close 5 s). The whole-suite router
+# stall after a client was blackholed (2.5-10 s) was not these settings (a 2 s or 5 s lease, a 1 s
+# wait_before_close and 4 TX threads were tried on 2026-12-20 and changed nothing): the suite's
+# routers ran on the agent's one-worker ZENOH_RUNTIME, leaked into pytest's environment
+# (agent_proc.AGENT_ENVIRONMENT says why the agent's TX now has its own worker).
 
 # Machine-local discovery: multicast scouting on loopback. The group is Zenoh's default.
 _MULTICAST_ADDRESS = "224.0.0.224:7446"
