@@ -20,7 +20,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m ruff check .
-	$(BIN)/python -m pytest -q --durations=25
+	$(BIN)/python -m pytest -q --durations=60
 
 # The whole-run accuracy tests with the raw steady-state maximum held to < 0.05 m too, stalls of
 # the machine included (make test leaves the 0.5 s after each stall out): for a quiet machine.
