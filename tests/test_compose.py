@@ -238,13 +238,12 @@ def test_podman_kill_of_an_agent_makes_its_neighbours_hold_and_run_mcap_survives
     neighbours = sorted({a for e in edges for a in e if victim in e} - {victim})
     others = sorted(set(range(1, scenario.n_agents + 1)) - {victim, *neighbours})
     assert neighbours == [1, 3] and others == [4]
-    end_ns = truth[-1].stamp_ns
-    if end_ns - kill_ns <= 2 * NS:
-        # Seen once in two clean-clone rehearsals on 2026-12-17: after the kill the truth stopped
-        # within 0.7 s and the survivors had to be KILLed at the stop; the same stall as
-        # test_netns' partition 2. An open defect (the session note), not a pass.
-        pytest.xfail(f"known: the fleet stalled {(end_ns - kill_ns) / NS:.2f} s after the kill")
-
+    # The fleet flew on after the kill (the truth went on to the recorder through the router).
+    # It once stopped within 0.7 s of the kill (2026-12-17, one of two clean-clone runs; this
+    # test then took it for the router stall of tests/test_router_stall.py and expected it). That
+    # stall needed the agent's one-worker runtime in the router, which the router's container
+    # never had; whatever it was, it now fails this test.
+    assert truth[-1].stamp_ns - kill_ns > 2 * NS, (truth[-1].stamp_ns - kill_ns) / NS
     # The dead agent says nothing more.
     assert not [r for r in controls if r.agent_id == victim and r.stamp_ns > kill_ns + NS // 10]
     for nb in neighbours:
