@@ -551,6 +551,8 @@ def _run_mission(station: GroundStation, opts: GroundOptions, mission: Mission, 
         f" rejoins {sum(rejoiner.rejoined.values())}"
     )
     station.stop_event.clear()
+    # An agent lost during the mission (killed, hung) cannot ack: the survivors are stopped.
+    ids = tuple(i for i in ids if i in station.alive_agents()) or ids
     if not opts.lockstep:  # lockstep: the stop was scheduled with the start
         station.require_acked(_command(station, io, "stop", ids))
     if opts.land:

@@ -109,6 +109,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="lockstep pacing: X times wall time when it can keep up; max (default): no pacing")
     ls.add_argument("--lockstep-timeout", type=float, default=10.0, metavar="S",
                     help="wall seconds a vehicle may keep the barrier waiting before it is dropped (default 10)")
+    ls.add_argument("--lockstep-gated", action="store_true",
+                    help="fault gates (swarm run with [[faults]]): sim time starts once they are armed on plant/gate")
     ls.add_argument("--lockstep-period-ms", type=int, default=None, metavar="MS",
                     help="the control period one step advances (default: the scenario's agents.rate_hz, else 20)")
     add_zenoh_args(p)
@@ -185,6 +187,7 @@ def options_from_args(args: argparse.Namespace) -> PlantOptions:
         lockstep=args.lockstep,
         speed=args.speed,
         lockstep_timeout_s=args.lockstep_timeout,
+        lockstep_gated=args.lockstep_gated,
         lockstep_period_ms=_period_ms(args),
     )
 

@@ -22,6 +22,9 @@ Membership:
   comes.
 With no member left sim time goes on at the pace (`speed`, or 1 for max) so failsafes still run.
 
+Fault gates (`--lockstep-gated`, sitl_plant.gates): sim time stands at each instant `swarm run`
+armed on plant/gate until it releases it, with the barrier changes its faults make.
+
 While frozen the plant still answers commands, sends heartbeats (on wall time, stamped with sim
 time) and repeats the current telemetry (the same time_boot_ms) every REPEAT_S, so a bridge can
 connect and a lost datagram cannot hang a vehicle.
@@ -34,6 +37,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+from sitl_plant.gates import FaultGates
 from swarm.clock import NS_PER_S, SIM_EPOCH_NS
 from swarm.errors import VehicleError
 from swarm.mavlink.conventions import LOCKSTEP_TICK_MASK
@@ -143,6 +147,8 @@ class LockstepLoop:
         self._clock_pub: Any = None
         self._alive: Any = None
         self._seen_alive: set[int] = set()
+        self.gates = FaultGates(bool(getattr(cfg, "lockstep_gated", False)))
+        self._gate_service: Any = None
 
     # --- what dispatch calls -------------------------------------------------------------
     def current_ms(self) -> int:
@@ -170,6 +176,7 @@ class LockstepLoop:
             "drops": b.drops,
             "rejoins": b.rejoins,
             "real_time_factor": round(sim_s / wall_s, 3) if wall_s > 0 else None,
+            **({"gates_pending": len(self.gates.pending), "gate_ns": self.gates.held_ns} if self.gates.gated else {}),
         }
 
     # --- the loop --------------------------------------------------------------------------
@@ -186,16 +193,22 @@ class LockstepLoop:
             plant._truth_pub.close()
             plant._truth_pub = transport.BlockingPublisher(plant._session, keys.plant_truth(plant.cfg.fleet))
         self._alive = transport.LivelinessWatcher(plant._session, plant.cfg.fleet, "agent")
+        from swarm.net.gate import GateService
+
+        clock = plant.clock
+        self._gate_service = GateService(
+            plant._session, plant.cfg.fleet, lambda req: self.gates.handle(req, clock.now_ns()), clock.now_ns
+        )
 
     def _close(self) -> None:
-        for obj in (self._alive, self._clock_pub):
+        for obj in (self._gate_service, self._alive, self._clock_pub):
             if obj is None:
                 continue
             try:
                 obj.close()
             except Exception as exc:
                 _log.debug("closing %r: %r", obj, exc)
-        self._alive = self._clock_pub = None
+        self._alive = self._clock_pub = self._gate_service = None
 
     def _publish(self, now: int) -> None:
         plant = self.plant
@@ -214,6 +227,7 @@ class LockstepLoop:
                         speed=self.speed,
                         members=sorted(b.members),
                         dropped=sorted(b.dropped),
+                        gate_ns=self.gates.held_ns,
                     )
                 )
             except Exception as exc:
@@ -231,12 +245,49 @@ class LockstepLoop:
                 continue
         self._seen_alive |= alive
         for vid in sorted(self.barrier.members):
-            if vid in self._seen_alive and vid not in alive:
+            if vid in self._seen_alive and vid not in alive and vid not in self.gates.joining:
                 self.barrier.leave(vid)
+
+    def _at_gate(self, wall: float) -> bool:
+        """True while sim time must stand at a fault gate (sitl_plant.gates)."""
+        gates, b = self.gates, self.barrier
+        if not gates.armed:
+            return True
+        now = self.plant.clock.now_ns()
+        current = self.current_ms()
+        if gates.joining:
+            gates.joining = {v for v in gates.joining if self.barrier.delivered.get(v, -1) < current}
+        gate = gates.due(now)
+        if gate is None:
+            return False
+        if b.members and not b.ready(current):
+            return True  # the agents finish this instant's tick first
+        if gates.held_ns != gate:
+            gates.held_ns = gate
+            b.events.append(f"lockstep: sim time held at the fault gate t = {current / 1000:.3f} s")
+            self._publish(now)
+        release = gates.take_release(gate)
+        if release is None:
+            return True
+        for vid in release.leave:
+            if vid in b.members:
+                b.members.discard(vid)
+                b.left.add(vid)
+            b.events.append(f"vehicle {vid} left the lockstep barrier at the fault gate t = {current / 1000:.3f} s")
+        for vid in release.join:
+            b.members.add(vid)
+            b.dropped.discard(vid)
+            b.left.discard(vid)
+            if b.delivered.get(vid, -1) < current:
+                gates.joining.add(vid)
+            b.events.append(f"vehicle {vid} expected back in the lockstep barrier at t = {current / 1000:.3f} s")
+        gates.held_ns = None
+        b.tick_wall = wall  # the wall timeout of the joined starts now, not at the last step
+        return True  # the next pass steps once every member (the joined too) is in
 
     def _may_step(self, wall: float) -> bool:
         b = self.barrier
-        if not b.started:
+        if not b.started or self._at_gate(wall):
             return False
         if b.members:
             if not b.ready(self.current_ms()):

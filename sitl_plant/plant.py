@@ -98,6 +98,7 @@ class PlantOptions:
     speed: float | None = None  # lockstep pacing: X times wall time; None = as fast as possible
     lockstep_timeout_s: float = 10.0  # wall seconds a vehicle may keep the barrier waiting
     lockstep_period_ms: int = 20  # one control period: the agents' rate must match
+    lockstep_gated: bool = False  # sim time waits for `swarm run`'s fault gates (swarm.net.gate)
 
     def autopilots(self) -> tuple[str, ...]:
         """The personality of each vehicle 1..n."""

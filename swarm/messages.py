@@ -42,6 +42,9 @@ __all__ = [
     "TruthVehicle",
     "TruthFrame",
     "ClockSample",
+    "LockstepGate",
+    "LockstepGateReply",
+    "FleetEvent",
     "MESSAGE_TYPES",
     "LIFECYCLE_STATES",
     "encode",
@@ -396,6 +399,54 @@ class ClockSample(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     speed: float | None = None
     members: list[int] = []
     dropped: list[int] = []
+    gate_ns: StampNs | None = None  # the plant holds sim time here until the launcher releases it
+    v: int = SCHEMA_VERSION
+
+
+class LockstepGate(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """A request to a lockstep plant's gate queryable (swarm/<fleet>/plant/gate), from
+    `swarm run` with [[faults]]. op "arm": hold sim time at each instant of at_ns (after every
+    member's setpoint for it is in) until released; sim time does not start before the plant
+    is armed when it runs with --lockstep-gated. op "release": go on from the gate at gate_ns,
+    vehicles `leave` out of the barrier at once, vehicles `join` expected in it from this
+    instant."""
+
+    op: Literal["arm", "release"]
+    at_ns: list[StampNs] = []
+    gate_ns: StampNs | None = None
+    leave: list[int] = []
+    join: list[int] = []
+    v: int = SCHEMA_VERSION
+
+
+class LockstepGateReply(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    ok: bool
+    sim_ns: StampNs  # the plant's current sim instant
+    reason: str = ""
+    v: int = SCHEMA_VERSION
+
+
+EventKind = Literal["fault", "exit", "respawn", "recovered"]
+
+
+class FleetEvent(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """Something that happened to the fleet's processes (swarm/<fleet>/events, from `swarm run`):
+    a scenario fault applied (kind "fault", action kill|stop|cont|restart), a process that exited
+    on its own or was killed (kind "exit", with its exit code), an agent process started again
+    (kind "respawn": --respawn or a restart fault) and back in the mission ("recovered").
+
+    stamp_ns: when, on the run's clock (sim time in lockstep: the exact gate instant); t_s:
+    mission time (since t0), None before the start."""
+
+    stamp_ns: StampNs
+    t_s: float | None
+    kind: EventKind
+    process: str  # "agent2", "plant", ...
+    agent: int | None = None
+    action: str = ""
+    exit_code: int | None = None
+    detail: str = ""
+    source: str = "launcher"
     v: int = SCHEMA_VERSION
 
 
@@ -410,6 +461,9 @@ MESSAGE_TYPES: dict[str, type] = {
     "DesignRecord": DesignRecord,
     "TruthFrame": TruthFrame,
     "ClockSample": ClockSample,
+    "FleetEvent": FleetEvent,
+    "LockstepGate": LockstepGate,
+    "LockstepGateReply": LockstepGateReply,
 }
 
 _encoder = msgspec.json.Encoder()

@@ -3,8 +3,11 @@
 Order of start: (router) -> recorder -> plant -> agents -> ground station. The ground station
 does the mission (upload, takeoff, start, monitor for the duration, stop); the launcher waits
 for it, then stops everything in reverse order (SIGTERM, then SIGKILL after a grace period),
-writes report.json and formation.png and prints a summary. Any child dying early, or Ctrl-C,
-stops the run the same way. Every child runs in its own session (process group), so a Ctrl-C
+writes report.json and formation.png and prints a summary. Any child but an agent dying early,
+or Ctrl-C, stops the run the same way. Once the mission is under way an agent that dies does not
+stop the run: it is recorded on swarm/<fleet>/events, started again with --respawn, and named in
+the summary and the exit code (3: an agent died and did not come back); a scenario's [[faults]]
+are applied to the agents' processes (swarm/commands/faults.py). Every child runs in its own session (process group), so a Ctrl-C
 at the terminal reaches only the launcher, which tears down in order.
 """
 
@@ -22,12 +25,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from swarm import process
+from swarm.commands.faults import EXIT_DIED, check_fault_run, judged_formation
 from swarm.commands.progress import Progress
+from swarm.commands.summary import summarise as _summarise
 from swarm.errors import LaunchError, SwarmError, TransportError
 from swarm.mavlink.conventions import DEFAULT_AGENT_PORT_BASE, DEFAULT_PLANT_PORT_BASE
 from swarm.net import keys, transport
 from swarm.recording.report import convergence_failure
-from swarm.recording.safety_report import safety_lines
 
 __all__ = ["main", "main_demo", "RunPlan", "Child", "plan_commands", "DEFAULT_DEMO_DURATION_S"]
 
@@ -65,6 +69,9 @@ class RunPlan:
     gcs_port: int = 0  # --gcs-port: the plant's ground-station port (QGroundControl), 0: off
     lockstep: bool = False  # --lockstep: the plant owns sim time (sitl_plant.lockstep)
     speed: str = "max"  # --speed X|max with --lockstep
+    faults: tuple = ()  # the scenario's [[faults]] (swarm.formation.faults.Fault)
+    respawn: bool = False  # --respawn: a dead agent process is started again after 1 s
+    rate_hz: float = 50.0
 
 
 def _py(module: str) -> list[str]:
@@ -123,6 +130,7 @@ def plan_commands(plan: RunPlan) -> list[Child]:
             + (["--autopilot", ",".join(plan.autopilots)] if plan.autopilots else [])
             + ["--gcs-port", str(plan.gcs_port)]
             + (["--lockstep", "--speed", plan.speed] if plan.lockstep else [])
+            + (["--lockstep-gated"] if plan.lockstep and plan.faults else [])
             + ports
             + key_args(None)
             + zargs("plant"),
@@ -161,6 +169,22 @@ class _Run:
         self.logs = plan.out / "logs"
         self.stop_requested = threading.Event()
         self.reason = ""
+        self.faults = None  # FaultRunner, once the agents are up
+        self.retired: list[process.Child] = []  # agent processes that died and were replaced
+        self._incarnations: dict[int, int] = {}
+
+    def _respawn(self, agent_id: int) -> process.Child:
+        """A new process of agent agent_id (its log: logs/agent<i>.<k>.log)."""
+        child = next(c for c in self.children if c.name == f"agent{agent_id}")
+        if child.proc is not None:
+            self.retired.append(child.proc)
+        k = self._incarnations[agent_id] = self._incarnations.get(agent_id, 0) + 1
+        name = f"agent{agent_id}.{k}"
+        child.proc = process.start(child.argv, name=name, log=self.logs / f"{name}.log")
+        return child.proc
+
+    def _agent_proc(self, agent_id: int) -> process.Child | None:
+        return next(c.proc for c in self.children if c.name == f"agent{agent_id}")
 
     def _start(self, child: Child) -> None:
         child.proc = process.start(child.argv, name=child.name, log=self.logs / f"{child.name}.log")
@@ -212,42 +236,67 @@ class _Run:
         if "router" in by_name:
             self._start(by_name["router"])
         with self._open_session() as session:
-            self._start(by_name["recorder"])
-            self._wait_alive(session, "recorder", None, 30)
-            if "viewer" in by_name:
-                self._start(by_name["viewer"])
-                url = self._wait_serving(by_name["viewer"], 30)
-                print(f"swarm run: live view: {url}", flush=True)
-            self._start(by_name["plant"])
-            self._wait_alive(session, "plant", None, 30)
-            for agent_id in self.plan.agents:
-                self._start(by_name[f"agent{agent_id}"])
-            # Many agent processes start slowly on a small machine (imports on 2 cores).
-            self._wait_alive(session, "agent", {str(i) for i in self.plan.agents}, max(60, 2 * len(self.plan.agents)))
-            self._start(by_name["ground"])
-            ground = by_name["ground"]
-            if self.plan.lockstep:
-                # Sim time may run slower than wall time (a loaded machine, many agents); the
-                # plant drops a hung agent, so this is only a net under the net.
-                deadline = time.monotonic() + (self.plan.duration_s + 60) * 20
-            else:
-                deadline = time.monotonic() + self.plan.duration_s + 120
-            with Progress(session, self.plan.fleet, self.plan.duration_s) as progress:
-                while ground.alive():
-                    if self.stop_requested.is_set():
-                        raise LaunchError(self.reason or "interrupted")
-                    dead = self._dead_child()
-                    if dead is not None:
-                        raise LaunchError(self._death_message(dead))
-                    if time.monotonic() > deadline:
-                        raise LaunchError("ground station did not finish in time")
-                    progress.tick()
-                    time.sleep(0.1)
-            if ground.proc.returncode != 0:
-                raise LaunchError(self._death_message(ground))
-            # Let the recorder take the last samples of the stop.
-            time.sleep(0.5)
+            try:
+                return self._execute(session, by_name)
+            finally:
+                self.close_faults()
+
+    def _execute(self, session, by_name: dict[str, Child]) -> int:
+        self._start(by_name["recorder"])
+        self._wait_alive(session, "recorder", None, 30)
+        if "viewer" in by_name:
+            self._start(by_name["viewer"])
+            url = self._wait_serving(by_name["viewer"], 30)
+            print(f"swarm run: live view: {url}", flush=True)
+        self._start(by_name["plant"])
+        self._wait_alive(session, "plant", None, 30)
+        for agent_id in self.plan.agents:
+            self._start(by_name[f"agent{agent_id}"])
+        # Many agent processes start slowly on a small machine (imports on 2 cores).
+        self._wait_alive(session, "agent", {str(i) for i in self.plan.agents}, max(60, 2 * len(self.plan.agents)))
+        from swarm.commands.faults import FaultRunner
+
+        self.faults = FaultRunner(
+            session, self.plan.fleet, self.plan.faults, agents=self.plan.agents,
+            agent_child=self._agent_proc, respawn=self._respawn, lockstep=self.plan.lockstep,
+            period_ns=round(1e9 / self.plan.rate_hz), respawn_dead=self.plan.respawn,
+            log=lambda text: print(text, file=sys.stderr, flush=True),
+        )
+        for agent_id in self.plan.agents:
+            child = by_name[f"agent{agent_id}"]
+            child.critical = False  # from here on an agent's death is an event, not the end
+            self.faults.watch(agent_id, child.proc)
+        self._start(by_name["ground"])
+        ground = by_name["ground"]
+        if self.plan.lockstep:
+            # Sim time may run slower than wall time (a loaded machine, many agents); the
+            # plant drops a hung agent, so this is only a net under the net.
+            deadline = time.monotonic() + (self.plan.duration_s + 60) * 20
+        else:
+            deadline = time.monotonic() + self.plan.duration_s + 120
+        with Progress(session, self.plan.fleet, self.plan.duration_s) as progress:
+            while ground.alive():
+                if self.stop_requested.is_set():
+                    raise LaunchError(self.reason or "interrupted")
+                dead = self._dead_child()
+                if dead is not None:
+                    raise LaunchError(self._death_message(dead))
+                if time.monotonic() > deadline:
+                    raise LaunchError("ground station did not finish in time")
+                self.faults.poll()
+                progress.tick()
+                time.sleep(0.1)
+        self.faults.poll()
+        if ground.proc.returncode != 0:
+            raise LaunchError(self._death_message(ground))
+        # Let the recorder take the last samples of the stop.
+        time.sleep(0.5)
+        self.faults.poll()
         return 0
+
+    def close_faults(self) -> None:
+        if self.faults is not None:
+            self.faults.close()
 
     def _open_session(self):
         """The launcher's own (read-only) session; a client retries until the router is up."""
@@ -273,59 +322,9 @@ class _Run:
         order = [c for c in reversed(self.children) if c.name not in ("recorder", "router")]
         order += [c for c in self.children if c.name == "recorder"]
         order += [c for c in self.children if c.name == "router"]
-        return process.stop_all([c.proc for c in order if c.proc is not None], _GRACE_S)
-
-
-def _summarise(report: dict) -> list[str]:
-    form = report.get("formation", {})
-    loop = report.get("loop", {})
-    ang = form.get("angular_velocity_rad_s", {})
-    lines = [
-        f"scenario {report.get('scenario')}  agents {report.get('agents')}  "
-        f"duration {_fmt(report.get('duration_s'))} s",
-        f"steady-state max |e| {_fmt(form.get('steady_state_max_abs_error_m'))} m  "
-        f"rms {_fmt(form.get('rms_error_m'))} m  "
-        f"settling {_fmt(form.get('settling_time_s'))} s",
-    ]
-    stalls = form.get("machine_stalls") or {}
-    if stalls.get("count"):
-        lines.append(
-            f"machine stalls {stalls['count']} (longest {1e3 * stalls['longest_s']:.0f} ms): "
-            f"max |e| {_fmt(stalls.get('steady_state_max_abs_error_m_outside'))} m outside them"
-        )
-    if ang:
-        lines.append(
-            f"angular velocity design {_fmt(ang.get('design'))} rad/s "
-            f"(expected mean {_fmt(ang.get('expected_mean'))}), "
-            f"measured {_fmt(ang.get('measured'))} rad/s"
-        )
-    if loop:
-        lat = loop.get("latency_ms", {})
-        lines.append(
-            f"loop rate min {_fmt(loop.get('rate_hz_min'))} Hz, deadline misses "
-            f"{_fmt(loop.get('deadline_miss_ratio'))}, latency p50 {_fmt(lat.get('p50'))} ms "
-            f"p99 {_fmt(lat.get('p99'))} ms"
-        )
-    lockstep = report.get("lockstep")
-    if lockstep:
-        dropped = lockstep.get("dropped_vehicles") or []
-        lines.append(
-            f"lockstep: {lockstep.get('steps')} steps of {_fmt(lockstep.get('period_s'))} s, real-time factor"
-            f" {_fmt(lockstep.get('real_time_factor'))} (sim {_fmt(lockstep.get('sim_span_s'))} s in wall"
-            f" {_fmt(lockstep.get('wall_span_s'))} s)" + (f", dropped vehicles {dropped}" if dropped else "")
-        )
-    guard = report.get("safety") or {}
-    if guard.get("limit_m") is not None or guard.get("geofence"):  # a scenario with [safety]
-        lines += safety_lines(guard)
-    return lines
-
-
-def _fmt(value) -> str:
-    if isinstance(value, float):
-        return f"{value:.4g}"
-    if isinstance(value, list):
-        return "[" + ", ".join(_fmt(v) for v in value) + "]"
-    return str(value)
+        codes = process.stop_all([c.proc for c in order if c.proc is not None], _GRACE_S)
+        codes.update({p.name: p.returncode for p in self.retired})
+        return codes
 
 
 def _parser(prog: str, demo: bool) -> argparse.ArgumentParser:
@@ -381,6 +380,11 @@ def _parser(prog: str, demo: bool) -> argparse.ArgumentParser:
     parser.add_argument(
         "--converge-tol", type=float, default=0.1,
         help="max steady-state |e| (m) outside the machine's stalls for the run to count as converged (exit 1 otherwise)",
+    )
+    parser.add_argument(
+        "--respawn", action="store_true",
+        help="start an agent process that died again after 1 s (as ROS 2 launch's respawn);"
+        " one that is back in the mission counts as recovered",
     )
     transport.add_zenoh_args(parser)
     return parser
@@ -460,6 +464,7 @@ def run(args: argparse.Namespace, scenario_path: Path) -> int:
         mavlink_keys = Path(secrets.name) / "mavlink"
         signing.make_keys(mavlink_keys, n_agents)
     duration = float(args.duration if args.duration is not None else scenario.duration_s)
+    check_fault_run(args, scenario, duration)
     plan = RunPlan(
         scenario=scenario_path.resolve(),
         out=out,
@@ -477,6 +482,9 @@ def run(args: argparse.Namespace, scenario_path: Path) -> int:
         gcs_port=args.gcs_port,
         lockstep=args.lockstep,
         speed=_speed(args, float(scenario.rate_hz)),
+        faults=tuple(scenario.faults),
+        respawn=bool(getattr(args, "respawn", False)),
+        rate_hz=float(scenario.rate_hz),
     )
     runner = _Run(plan)
 
@@ -493,6 +501,7 @@ def run(args: argparse.Namespace, scenario_path: Path) -> int:
     except SwarmError as exc:
         failure = str(exc)
     finally:
+        runner.close_faults()
         codes = runner.shutdown()
         signal.signal(signal.SIGINT, old_int)
         signal.signal(signal.SIGTERM, old_term)
@@ -516,10 +525,18 @@ def run(args: argparse.Namespace, scenario_path: Path) -> int:
             failure = failure or f"report: {exc}"
     for line in _summarise(report) if report else []:
         print(line)
+    deaths = runner.faults.deaths if runner.faults is not None else []
+    for death in deaths:
+        print(f"died: {death.text()}")
     if failure:
         print(f"swarm run: FAILED: {failure} (logs in {out / 'logs'})", file=sys.stderr)
         return 1
-    why = convergence_failure(report.get("formation", {}), args.converge_tol)
+    lost = [d for d in deaths if not d.recovered]
+    if lost:
+        names = ", ".join(sorted({d.process for d in lost}))
+        print(f"swarm run: FAILED: process(es) died and did not come back: {names}", file=sys.stderr)
+        return EXIT_DIED
+    why = convergence_failure(judged_formation(report), args.converge_tol)
     if why:
         print(f"swarm run: FAILED: did not converge ({why})", file=sys.stderr)
         return 1

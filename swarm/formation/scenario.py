@@ -111,6 +111,7 @@ class _File(_Section):
     agents: _Agents = msgspec.field(default_factory=_Agents)
     phases: list[dict[str, Any]] = []  # validated by swarm.formation.phases
     safety: dict[str, Any] | None = None  # validated by swarm.formation.safety
+    faults: list[dict[str, Any]] = []  # validated by swarm.formation.faults
 
 
 AUTOPILOTS = ("px4", "ardupilot")
@@ -158,6 +159,7 @@ class Scenario:
     path: Path | None = None
     phases: tuple[Any, ...] = ()  # swarm.formation.phases.Phase, after the base (t = 0)
     safety: Any = None  # swarm.formation.safety.Safety ([safety]), or None: no limits
+    faults: tuple[Any, ...] = ()  # swarm.formation.faults.Fault ([[faults]]), in time order
 
     @property
     def effective_hold_lead(self) -> float:
@@ -451,6 +453,10 @@ def _validate(file: _File, text: str, path: Path | None) -> Scenario:
         from swarm.formation.safety import attach_safety
 
         scenario = attach_safety(scenario, file.safety)
+    if file.faults:
+        from swarm.formation.faults import attach_faults
+
+        scenario = attach_faults(scenario, file.faults)
     return scenario
 
 

@@ -8,6 +8,8 @@ Layout (docs/design.md):
     swarm/<fleet>/agent/<id>/config       queryable: configuration upload
     swarm/<fleet>/agent/<id>/config/active   the configuration in force (published on accept)
     swarm/<fleet>/cmd                     fleet commands
+    swarm/<fleet>/events                  fleet events: faults applied, processes died/respawned
+    swarm/<fleet>/plant/gate              queryable of a lockstep plant: fault gates (swarm run)
     swarm/<fleet>/ground/design           the design record
     swarm/<fleet>/plant/truth             simulator ground truth
     swarm/<fleet>/viz/scene, viz/poses    Foxglove extras written by the recorder (not on the wire)
@@ -37,6 +39,8 @@ __all__ = [
     "all_agent_controls",
     "agent_all",
     "fleet_cmd",
+    "fleet_events",
+    "plant_gate",
     "ground_design",
     "ground_mission",
     "ground_all",
@@ -119,6 +123,11 @@ def fleet_cmd(fleet: str) -> str:
     return f"{fleet_root(fleet)}/cmd"
 
 
+def fleet_events(fleet: str) -> str:
+    """Fleet events (messages.FleetEvent): faults applied, processes that died or came back."""
+    return f"{fleet_root(fleet)}/events"
+
+
 def ground_design(fleet: str) -> str:
     return f"{fleet_root(fleet)}/ground/design"
 
@@ -130,6 +139,11 @@ def ground_mission(fleet: str) -> str:
 
 def plant_truth(fleet: str) -> str:
     return f"{fleet_root(fleet)}/plant/truth"
+
+
+def plant_gate(fleet: str) -> str:
+    """Queryable of a lockstep plant: arm and release fault gates (messages.LockstepGate)."""
+    return f"{fleet_root(fleet)}/plant/gate"
 
 
 def sim_clock(fleet: str) -> str:

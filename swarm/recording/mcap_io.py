@@ -47,6 +47,7 @@ from swarm.messages import (
     ControlReport,
     DesignRecord,
     FleetCommand,
+    FleetEvent,
     TruthFrame,
     decode,
     encode,
@@ -105,6 +106,7 @@ _FLEET_TYPES: dict[str, type] = {
     keys.ground_design(_F).removeprefix(_FLEET_PREFIX): DesignRecord,
     keys.plant_truth(_F).removeprefix(_FLEET_PREFIX): TruthFrame,
     keys.sim_clock(_F).removeprefix(_FLEET_PREFIX): ClockSample,
+    keys.fleet_events(_F).removeprefix(_FLEET_PREFIX): FleetEvent,
 }
 _FOXGLOVE_SCHEMAS: dict[str, str] = {
     keys.viz_scene(_F).removeprefix(_FLEET_PREFIX): "foxglove.SceneUpdate",

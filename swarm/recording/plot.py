@@ -165,6 +165,26 @@ def _phase_marks(axes: list, run: RunData, geo: Geometry | None) -> None:
                 va="top", ha="left", fontsize=7)
 
 
+_EVENT_COLOURS = {"fault": "tab:red", "exit": "k", "respawn": "tab:blue", "recovered": "tab:green"}
+
+
+def _event_marks(axes: list, run: RunData) -> None:
+    """Fleet events (swarm/<fleet>/events: faults, deaths, respawns, recoveries): a dotted line
+    at each, labelled on the error axis (report.json "faults" lists them)."""
+    if run.t0_ns is None:
+        return
+    for ev in run.events:
+        if ev.stamp_ns < run.t0_ns:
+            continue
+        t = (ev.stamp_ns - run.t0_ns) / 1e9
+        colour = _EVENT_COLOURS.get(ev.kind, "tab:purple")
+        for ax in axes:
+            ax.axvline(t, color=colour, ls=":", lw=1.2, alpha=0.9)
+        label = f"{ev.action or ev.kind} {ev.process}"
+        axes[-1].text(t, 0.02, " " + label, transform=axes[-1].get_xaxis_transform(), rotation=90,
+                      va="bottom", ha="right", fontsize=7, color=colour)
+
+
 def plot_run(mcap_path: str | Path, png_path: str | Path, *, run: RunData | None = None) -> Path:
     """Write the run's figure to png_path (returns it)."""
     import matplotlib
@@ -181,6 +201,7 @@ def plot_run(mcap_path: str | Path, png_path: str | Path, *, run: RunData | None
         _errors(axes[1, 0], run, geo)
         _timing(axes[1, 1], run)
         _phase_marks([axes[0, 1], axes[1, 0]], run, geo)
+        _event_marks([axes[0, 1], axes[1, 0]], run)
         name = run.design.scenario if run.design is not None else Path(mcap_path).name
         fig.suptitle(f"{name}: {len(run.ids)} agents")
         fig.tight_layout()

@@ -27,6 +27,7 @@ import numpy as np
 
 from swarm.formation import scaling
 from swarm.messages import DesignRecord
+from swarm.recording.event_report import fault_section
 from swarm.recording.phase_report import desired_for_pairs, mission_of, phase_lines, phase_section
 from swarm.recording.rundata import RunData, load_run
 from swarm.recording.safety_report import safety_lines, safety_section
@@ -463,6 +464,7 @@ def build_report(
             "formation": formation,
             "phases": phase_section(run, mission) if mission is not None else None,
             "safety": safety_section(run),
+            "faults": fault_section(run, geo),
             "loop": _loop(run),
             "messages": messages,
             "messages_total": {
