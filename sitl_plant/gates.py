@@ -29,6 +29,7 @@ class Release:
     gate_ns: int
     leave: list[int]
     join: list[int]
+    mute: list[int]
 
 
 @dataclass
@@ -62,7 +63,7 @@ class FaultGates:
                     return LockstepGateReply(ok=True, sim_ns=now_ns)  # a retry
                 return LockstepGateReply(ok=False, sim_ns=now_ns, reason=f"no gate at {req.gate_ns}")
             if not any(r.gate_ns == req.gate_ns for r in self.releases):
-                self.releases.append(Release(req.gate_ns, list(req.leave), list(req.join)))
+                self.releases.append(Release(req.gate_ns, list(req.leave), list(req.join), list(req.mute)))
             return LockstepGateReply(ok=True, sim_ns=now_ns)
 
     def due(self, now_ns: int) -> int | None:

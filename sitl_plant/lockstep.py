@@ -148,6 +148,10 @@ class LockstepLoop:
         self._alive: Any = None
         self._seen_alive: set[int] = set()
         self.gates = FaultGates(bool(getattr(cfg, "lockstep_gated", False)))
+        # Vehicles of agents a fault gate took out (stopped, killed): no step telemetry until
+        # released back, so a continued agent does not wake to a backlog of instants it missed
+        # but to the current one (sent when the gate that expects it back is released).
+        plant.muted_vehicles = set()
         self._gate_service: Any = None
 
     # --- what dispatch calls -------------------------------------------------------------
@@ -269,12 +273,14 @@ class LockstepLoop:
         release = gates.take_release(gate)
         if release is None:
             return True
+        self.plant.muted_vehicles.update(vid - 1 for vid in release.mute)
         for vid in release.leave:
             if vid in b.members:
                 b.members.discard(vid)
                 b.left.add(vid)
             b.events.append(f"vehicle {vid} left the lockstep barrier at the fault gate t = {current / 1000:.3f} s")
         for vid in release.join:
+            self.plant.muted_vehicles.discard(vid - 1)
             b.members.add(vid)
             b.dropped.discard(vid)
             b.left.discard(vid)
@@ -283,6 +289,8 @@ class LockstepLoop:
             b.events.append(f"vehicle {vid} expected back in the lockstep barrier at t = {current / 1000:.3f} s")
         gates.held_ns = None
         b.tick_wall = wall  # the wall timeout of the joined starts now, not at the last step
+        if release.join:
+            self._publish(now)  # the joined get the current instant's telemetry at once
         return True  # the next pass steps once every member (the joined too) is in
 
     def _may_step(self, wall: float) -> bool:

@@ -183,7 +183,10 @@ class RadioMixin:
         gcs = self._gcs_addr
         socks = self._socks
         bundle = self.cfg.bundle
+        muted = getattr(self, "muted_vehicles", ())  # lockstep fault gates: stopped agents' vehicles
         for i in range(self.n):
+            if i in muted:
+                continue
             if explicit[i]:
                 send = []
                 for m in TELEMETRY_IDS:

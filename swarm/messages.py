@@ -409,13 +409,15 @@ class LockstepGate(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     member's setpoint for it is in) until released; sim time does not start before the plant
     is armed when it runs with --lockstep-gated. op "release": go on from the gate at gate_ns,
     vehicles `leave` out of the barrier at once, vehicles `join` expected in it from this
-    instant."""
+    instant, vehicles `mute` get no step telemetry until a release joins them (a stopped agent
+    then wakes to the current instant, not to a backlog of missed ones)."""
 
     op: Literal["arm", "release"]
     at_ns: list[StampNs] = []
     gate_ns: StampNs | None = None
     leave: list[int] = []
     join: list[int] = []
+    mute: list[int] = []
     v: int = SCHEMA_VERSION
 
 

@@ -229,6 +229,7 @@ class FaultRunner:
         alive = self._alive.alive()
         wall = time.monotonic()
         leave, join, waiting = [], [], []
+        mute = [f.agent for f in gate.faults if f.action == "stop"]
         final: dict[int, str] = {}
         for fault in gate.faults:
             final[fault.agent] = "gone" if fault.action in ("kill", "stop") else "back"
@@ -249,7 +250,7 @@ class FaultRunner:
                 f" not seen gone or back within {CONDITION_TIMEOUT_S:g} s; releasing anyway"
             )
         reply = request_gate(
-            self._session, self.fleet, LockstepGate(op="release", gate_ns=gate.at_ns, leave=leave, join=join)
+            self._session, self.fleet, LockstepGate(op="release", gate_ns=gate.at_ns, leave=leave, join=join, mute=mute)
         )
         if not reply.ok:
             raise LaunchError(f"lockstep fault gate at {gate.at_ns} not released: {reply.reason}")
