@@ -44,6 +44,12 @@ def _examples() -> list[msgspec.Struct]:
                                 mu=m.MuComponents(), mu_tilde=m.MuComponents())],
         ),
         m.ClockSample(stamp_ns=1, step=0, period_ns=20_000_000, speed=None, members=[1], dropped=[]),
+        m.ClockSample(stamp_ns=1, step=0, period_ns=20_000_000, gate_ns=1),
+        m.LockstepGate(op="arm", at_ns=[5, 6]),
+        m.LockstepGate(op="release", gate_ns=5, leave=[2], join=[], mute=[2]),
+        m.LockstepGateReply(ok=False, sim_ns=3, reason="gate past"),
+        m.FleetEvent(stamp_ns=2, t_s=8.0, kind="fault", process="agent2", agent=2, action="kill", detail="faults[0]"),
+        m.FleetEvent(stamp_ns=3, t_s=None, kind="exit", process="agent2", agent=2, exit_code=-9),
         m.TruthFrame(stamp_ns=1, t=None, vehicles=[
             m.TruthVehicle(id=1, position=[0.0, 0.0, -10.0], velocity=[0.0, 0.0, 0.0], yaw=0.0)]),
     ]
