@@ -147,10 +147,17 @@ def test_lockstep_stop_and_cont_happen_at_exact_sim_instants(stop_cont_run: RunR
     faults = [(e.stamp_ns - t0, e.kind, e.agent, e.action) for e in events]
     assert faults == [(5 * NS, "fault", 2, "stop"), (6 * NS, "fault", 2, "cont")], faults
     assert [e.t_s for e in events] == [5.0, 6.0]
+    # Recorded on the sim timeline: the MCAP log time is the event's own sim instant.
+    logged = [log for _t, log, _p, _d in iter_messages(run.mcap, [keys.fleet_events(run.fleet)])]
+    assert logged == [e.stamp_ns for e in events]
     # Agent 2's last tick before the stop is the gate's instant; it ticks again only from the cont.
     controls = _controls(run)
     ticks2 = sorted(c.stamp_ns - t0 for c in controls if c.agent_id == 2)
     assert max(t for t in ticks2 if t <= 6 * NS) == 5 * NS, [t / NS for t in ticks2 if 4.9 * NS < t < 6.5 * NS]
+    # Every other agent ticks on through the stop, the tick at the gate and the next one included.
+    for i in (1, 3, 4):
+        ticks = {c.stamp_ns - t0 for c in controls if c.agent_id == i}
+        assert {5 * NS - PERIOD_NS, 5 * NS, 5 * NS + PERIOD_NS, 6 * NS, 6 * NS + PERIOD_NS} <= ticks, i
     # Its neighbours (1 and 3; 4 is not one) hold on the very next tick, for the same reason,
     # and resume on the same tick.
     holds: dict[int, int] = {}

@@ -27,7 +27,7 @@ import numpy as np
 
 from swarm.formation import scaling
 from swarm.messages import DesignRecord
-from swarm.recording.event_report import fault_section
+from swarm.recording.event_report import fault_lines, fault_section
 from swarm.recording.phase_report import desired_for_pairs, mission_of, phase_lines, phase_section
 from swarm.recording.rundata import RunData, load_run
 from swarm.recording.safety_report import safety_lines, safety_section
@@ -561,6 +561,7 @@ def format_report(rep: dict[str, Any]) -> str:
     if rep.get("phases"):
         lines += phase_lines(rep["phases"])
     lines += safety_lines(rep.get("safety"))
+    lines += fault_lines(rep.get("faults"))
     loop = rep["loop"]
     if loop["agents_reporting"]:
         lat, age = loop["latency_ms"], loop["data_age_ms"]
