@@ -244,3 +244,28 @@ def test_respawn_brings_a_killed_agent_back_and_the_run_exits_0(tmp_path: Path) 
     assert run.returncode == 0, run.stderr[-2000:]
     assert "recovered at t =" in run.stdout
     assert (run.out / "logs" / "agent2.1.log").exists()
+
+
+@pytest.mark.slow
+def test_real_time_stop_cont_and_restart(tmp_path: Path) -> None:
+    """Real time, no --respawn: agent 4 hung for 1 s (past its vehicle's offboard-loss timer: it
+    recovers by itself), agent 3 restarted (a new process at once, brought back by the ground
+    station's rejoiner). Only what a loaded machine cannot break is asserted."""
+    entries = [(5.0, 4, "stop"), (6.0, 4, "cont"), (9.0, 3, "restart")]
+    run = _swarm_run(_faults(*entries), tmp_path / "rt", 20, "--converge-tol", "0.25", prefix="frt")
+    events = _events(run)
+    kinds = [(e.kind, e.process, e.action) for e in events]
+    assert kinds == [
+        ("fault", "agent4", "stop"), ("fault", "agent4", "cont"), ("fault", "agent3", "restart"),
+        ("exit", "agent3", ""), ("respawn", "agent3", ""), ("recovered", "agent3", ""),
+    ], kinds
+    # Applied on the wall clock after t0 + at_s: never early, late by the loop's poll and stalls.
+    for ev, (at, _agent, _action) in zip(events[:3], entries, strict=True):
+        assert at <= ev.t_s < at + 1.0, (ev.t_s, at)
+    assert events[3].exit_code == -9
+    incidents = _report(run)["faults"]["incidents"]
+    print(f"incidents: {incidents}")
+    assert [(i["what"], i["agent"]) for i in incidents] == [("stop", 4), ("restart", 3)]
+    assert all(i["reconverged_after_s"] is not None for i in incidents), incidents
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "died: agent3 died (fault faults[2]: restart, exit code -9)" in run.stdout

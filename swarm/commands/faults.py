@@ -161,7 +161,8 @@ class FaultRunner:
         except Exception as exc:  # zenoh's own error: the event is still in the summary
             self._log(f"swarm run: event not published: {exc!r}")
         when = f"t = {ev.t_s:.3f} s" if ev.t_s is not None else "before t0"
-        self._log(f"swarm run: event at {when}: {kind} {process} {fields.get('action', '')} {fields.get('detail', '')}".rstrip())
+        words = [kind, process, fields.get("action", ""), fields.get("detail", "")]
+        self._log(f"swarm run: event at {when}: {' '.join(w for w in words if w)}")
         return ev
 
     # --- the loop ----------------------------------------------------------------------------

@@ -107,7 +107,7 @@ def fault_lines(section: dict[str, Any] | None) -> list[str]:
     for e in section["events"]:
         when = f"t = {e['t_s']:.3f} s" if e["t_s"] is not None else "before t0"
         what = e["action"] or (f"exit code {e['exit_code']}" if e["kind"] == "exit" else "")
-        lines.append(f"event {when}: {e['kind']} {e['process']} {what} {e['detail']}".rstrip())
+        lines.append(f"event {when}: " + " ".join(w for w in (e["kind"], e["process"], what, e["detail"]) if w))
     for i in section["incidents"]:
         back = f"back after {i['back_after_s']:.2f} s" if i["back_after_s"] is not None else "not back"
         conv = (f", reconverged {i['reconverged_after_s']:.2f} s after it" if i["reconverged_after_s"] is not None
