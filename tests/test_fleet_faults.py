@@ -6,7 +6,7 @@ swarm/<fleet>/events and read back from the MCAP, report.json and the plot.
   `swarm run` refuses what it cannot do before anything starts;
 - lockstep, stop agent 2 at 5 s / cont at 6 s: the fault gates make the instants exact (the
   events' stamps are t0 + 5 s and t0 + 6 s to the nanosecond, agent 2's last tick is the one at
-  5 s, its neighbours hold on the same tick, 5.02 s, and resume on the same tick);
+  5 s, its neighbours hold on the same tick, 5.02 s, and resume within one tick of each other);
 - lockstep, kill agent 2 at 8 s without --respawn: the run goes on to its end, exits 3 and
   names agent 2; the death is recorded at the gate instant;
 - real time, --respawn, kill agent 2 at 8 s: the agent is started again 1 s after its death,
@@ -172,7 +172,10 @@ def test_lockstep_stop_and_cont_happen_at_exact_sim_instants(stop_cont_run: RunR
     print(f"holds {holds}, resumes {resumes}")
     assert holds.get(1) == holds.get(3) == 5 * NS + PERIOD_NS, holds
     assert 4 not in holds or holds[4] > 6 * NS
-    assert resumes.get(1) == resumes.get(3) and resumes[1] > 6 * NS, resumes
+    # Resuming is the agents' own lockstep logic, not the gate's: a neighbour that starts
+    # publishing again at tick X is seen at X or at X + 1 tick (agent_proc.lockstep_loop waits
+    # only for neighbours that published the tick before), so within one period of each other.
+    assert 6 * NS < resumes[1] and 6 * NS < resumes[3] and abs(resumes[1] - resumes[3]) <= PERIOD_NS, resumes
     # report.json lists the events and the incident; the plot was drawn.
     section = report["faults"]
     assert [(e["t_s"], e["kind"], e["action"]) for e in section["events"]] == [(5.0, "fault", "stop"), (6.0, "fault", "cont")]
