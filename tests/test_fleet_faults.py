@@ -272,3 +272,17 @@ def test_real_time_stop_cont_and_restart(tmp_path: Path) -> None:
     assert all(i["reconverged_after_s"] is not None for i in incidents), incidents
     assert run.returncode == 0, run.stderr[-2000:]
     assert "died: agent3 died (fault faults[2]: restart, exit code -9)" in run.stdout
+
+
+@pytest.mark.slow
+def test_real_time_kill_without_respawn_goes_on_and_names_the_dead(tmp_path: Path) -> None:
+    """Real time: the ground station finishes the mission and stops the survivors (the dead
+    agent cannot ack), the run exits 3 and names agent 2."""
+    run = _swarm_run(_faults((6.0, 2, "kill")), tmp_path / "rtkill", 12, "--converge-tol", "0.25", prefix="frk")
+    assert run.returncode == 3, run.stderr[-2000:]
+    assert "died: agent2 died (fault faults[0]: kill, exit code -9)" in run.stdout
+    assert "not recovered" in run.stdout
+    codes = json.loads((run.out / "logs" / "exit_codes.json").read_text())
+    assert codes["ground"] == 0 and codes["agent2"] == -9, codes
+    assert [(e.kind, e.process) for e in _events(run)] == [("fault", "agent2"), ("exit", "agent2")]
+    assert _report(run)["duration_s"] > 11.5  # to the mission's end (the stop comes on the wall clock)
