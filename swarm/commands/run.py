@@ -7,8 +7,9 @@ writes report.json and formation.png and prints a summary. Any child but an agen
 or Ctrl-C, stops the run the same way. Once the mission is under way an agent that dies does not
 stop the run: it is recorded on swarm/<fleet>/events, started again with --respawn, and named in
 the summary and the exit code (3: an agent died and did not come back); a scenario's [[faults]]
-are applied to the agents' processes (swarm/commands/faults.py). Every child runs in its own session (process group), so a Ctrl-C
-at the terminal reaches only the launcher, which tears down in order.
+are applied to the agents' processes (swarm/commands/faults.py). Every child runs in its own
+session (process group), so a Ctrl-C at the terminal reaches only the launcher, which tears
+down in order.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from swarm import process
-from swarm.commands.faults import EXIT_DIED, check_fault_run, judged_formation
+from swarm.commands.faults import EXIT_DIED, FaultRunner, check_fault_run, judged_formation
 from swarm.commands.progress import Progress
 from swarm.commands.summary import summarise as _summarise
 from swarm.errors import LaunchError, SwarmError, TransportError
@@ -254,8 +255,6 @@ class _Run:
             self._start(by_name[f"agent{agent_id}"])
         # Many agent processes start slowly on a small machine (imports on 2 cores).
         self._wait_alive(session, "agent", {str(i) for i in self.plan.agents}, max(60, 2 * len(self.plan.agents)))
-        from swarm.commands.faults import FaultRunner
-
         self.faults = FaultRunner(
             session, self.plan.fleet, self.plan.faults, agents=self.plan.agents,
             agent_child=self._agent_proc, respawn=self._respawn, lockstep=self.plan.lockstep,
