@@ -286,3 +286,35 @@ def test_real_time_kill_without_respawn_goes_on_and_names_the_dead(tmp_path: Pat
     assert codes["ground"] == 0 and codes["agent2"] == -9, codes
     assert [(e.kind, e.process) for e in _events(run)] == [("fault", "agent2"), ("exit", "agent2")]
     assert _report(run)["duration_s"] > 11.5  # to the mission's end (the stop comes on the wall clock)
+
+
+# --- the pieces, without processes ---------------------------------------------------------------
+
+
+def test_gate_instants_round_up_to_the_step_grid() -> None:
+    from swarm.commands.faults import gate_instants_ns
+    from swarm.formation.faults import Fault
+
+    faults = (Fault(0, 5.0, 2, "stop"), Fault(1, 6.01, 2, "cont"), Fault(2, 6.0, 3, "kill"))
+    t0 = 1_000 * NS
+    assert gate_instants_ns(t0, faults, PERIOD_NS) == [t0 + 5 * NS, t0 + 6 * NS + PERIOD_NS, t0 + 6 * NS]
+
+
+def test_fault_gates_arm_hold_and_release() -> None:
+    from sitl_plant.gates import FaultGates
+    from swarm.messages import LockstepGate
+
+    gates = FaultGates(gated=True)
+    assert not gates.armed
+    refused = gates.handle(LockstepGate(op="arm", at_ns=[5, 50]), now_ns=10)
+    assert not refused.ok and "already past" in refused.reason and not gates.armed
+    assert gates.handle(LockstepGate(op="arm", at_ns=[50, 70]), now_ns=10).ok and gates.armed
+    assert gates.due(40) is None and gates.due(50) == 50
+    assert gates.take_release(50) is None  # held until released
+    assert not gates.handle(LockstepGate(op="release", gate_ns=60), now_ns=50).ok
+    assert gates.handle(LockstepGate(op="release", gate_ns=50, leave=[2], mute=[2]), now_ns=50).ok
+    release = gates.take_release(50)
+    assert release is not None and release.leave == [2] and release.mute == [2]
+    assert gates.handle(LockstepGate(op="release", gate_ns=50, leave=[2]), now_ns=50).ok  # a retry
+    assert gates.due(60) is None and gates.due(70) == 70
+    assert FaultGates(gated=False).armed  # without --lockstep-gated nothing waits
