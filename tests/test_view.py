@@ -178,8 +178,21 @@ def test_swarm_run_view_serves_scene_poses_and_state_at_10_hz(tmp_path):
         scene, poses = keys.viz_scene(fleet), keys.viz_poses(fleet)
         wanted = {scene, poses, keys.agent_status(fleet, 1), keys.agent_state(fleet, 1)}
 
+        def edges(s, m) -> int:
+            channel = next(c for c in s.channels.values() if c["topic"] == scene)
+            return sum(e["id"].startswith("edge/") for e in decode_message(channel, m.data)["entities"])
+
+        # 60 scenes, the last 10 after the design came (the ground station uploads it once the
+        # agents are up: on a loaded machine more than 60 scenes after the first truth; seen in
+        # a clean-clone run of 2026-12-22, the last 10 of the first 60 scenes had no edge yet).
+        checked = [0]  # the scene count last looked at (decode each new scene once)
+
         def done(s):
-            return len(s.by_topic(scene)) >= 60
+            scenes = s.by_topic(scene)
+            if len(scenes) < 60 or len(scenes) == checked[0]:
+                return False
+            checked[0] = len(scenes)
+            return all(edges(s, m) for m in scenes[-10:])
 
         session = watch(url, 60.0, subscribe=lambda t: t in wanted or "/agent/" in t, until=done)
         # A viewer connecting mid-run gets the design (uploaded once, long before) and the
