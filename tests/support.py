@@ -52,8 +52,12 @@ def _udp_free(port: int) -> bool:
         s.close()
 
 
-def free_port_base(count: int, lo: int = 20000, hi: int = 60000) -> int:
-    """A base port such that base..base+count-1 are free UDP ports on loopback right now."""
+def free_port_base(count: int, lo: int = 20000, hi: int = 32700) -> int:
+    """A base port such that base..base+count-1 are free UDP ports on loopback right now.
+
+    Below Linux's ephemeral range (32768-60999): a port picked there can be handed to any
+    socket bound to port 0 (a Zenoh link, a resolver) before the test's process binds it (seen
+    in a clean-clone run of 2026-12-22: an agent refused its port as taken)."""
     rng = random.Random(uuid.uuid4().int)
     for _ in range(200):
         base = rng.randrange(lo, hi - count)
