@@ -27,11 +27,12 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import IO
+from typing import IO, Any
 
 from ground_station.mission import Mission, configs_of_record, prepare_mission
 from ground_station.monitor import Monitor, Screen
 from ground_station.phase_upload import upload_phase
+from ground_station.reform import Reformer
 from ground_station.rejoin import Rejoiner
 from ground_station.results import (
     EXIT_AGENTS,
@@ -366,7 +367,7 @@ def run(
                 )
             station.clock = follower.clock
         try:
-            return _dispatch(station, opts, mission, io)
+            return _dispatch(station, opts, mission, io, follower)
         except GroundError as exc:
             if station.stop_event.is_set() and not isinstance(exc, Interrupted):
                 raise Interrupted(f"interrupted ({exc})") from exc
@@ -377,7 +378,9 @@ def run(
                 follower.close()
 
 
-def _dispatch(station: GroundStation, opts: GroundOptions, mission: Mission | None, io: _Out) -> int:
+def _dispatch(
+    station: GroundStation, opts: GroundOptions, mission: Mission | None, io: _Out, follower: Any = None
+) -> int:
     match opts.command:
         case "upload":
             assert mission is not None
@@ -400,7 +403,7 @@ def _dispatch(station: GroundStation, opts: GroundOptions, mission: Mission | No
             return _monitor(station, opts, mission, io)
         case "run":
             assert mission is not None
-            return _run_mission(station, opts, mission, io)
+            return _run_mission(station, opts, mission, io, follower)
         case "phase":
             return upload_phase(station, opts, io)
     return _fleet_command(station, opts, mission, io)
@@ -484,7 +487,19 @@ def _rejoiner_for_running_fleet(
     return rejoiner
 
 
-def _run_mission(station: GroundStation, opts: GroundOptions, mission: Mission, io: _Out) -> int:
+def _gate_of(follower: Any) -> Callable[[], int | None]:
+    """Lockstep: the fault gate sim time stands at now (None: it runs), from the clock samples."""
+
+    def gate_ns() -> int | None:
+        latest = follower.latest if follower is not None else None
+        return latest.gate_ns if latest is not None else None
+
+    return gate_ns
+
+
+def _run_mission(
+    station: GroundStation, opts: GroundOptions, mission: Mission, io: _Out, follower: Any = None
+) -> int:
     duration_s = opts.duration_s if opts.duration_s is not None else mission.duration_s
     ids = mission.agent_ids
     rejoiner = Rejoiner(
@@ -497,6 +512,7 @@ def _run_mission(station: GroundStation, opts: GroundOptions, mission: Mission, 
         log=lambda text: io.say(f"event: {text}"),
     )
     airborne = False
+    reformer: Reformer | None = None
 
     def adopt(record: DesignRecord) -> None:
         """A phase uploaded in flight: re-publish it, and rejoin agents with it."""
@@ -530,6 +546,12 @@ def _run_mission(station: GroundStation, opts: GroundOptions, mission: Mission, 
             )
         rejoiner.stage, rejoiner.t0_ns = "started", t0_ns
         rejoiner.log = lambda _text: None  # the monitor shows events from here on
+        recovery = getattr(mission.scenario, "recovery", None)
+        if recovery is not None and recovery.reform:
+            reformer = Reformer(
+                station, mission, t0_ns=t0_ns, lockstep=opts.lockstep, gate_ns=_gate_of(follower),
+                rejoiner=rejoiner,
+            )
         monitor = Monitor(
             station,
             expected=ids,
@@ -538,12 +560,15 @@ def _run_mission(station: GroundStation, opts: GroundOptions, mission: Mission, 
             duration_s=duration_s,
             t0_ns=t0_ns,
             rejoiner=rejoiner,
+            reformer=reformer,
             screen=Screen(io.out),
         )
         try:
             last = monitor.run(t0_ns + int(duration_s * NS_PER_S))
         finally:
             monitor.close()
+            if reformer is not None:
+                reformer.close()
         if station.stop_event.is_set():
             raise Interrupted("interrupted")
     except GroundError as exc:
@@ -559,6 +584,7 @@ def _run_mission(station: GroundStation, opts: GroundOptions, mission: Mission, 
     io.say(
         f"mission done after {duration_s:g} s: max |e| {final_error} m at the end;"
         f" rejoins {sum(rejoiner.rejoined.values())}"
+        + (f"; re-formations {sum(s.ok for s in reformer.switches)}" if reformer is not None else "")
     )
     station.stop_event.clear()
     # An agent lost during the mission (killed, hung) cannot ack: the survivors are stopped.

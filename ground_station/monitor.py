@@ -222,6 +222,7 @@ class Monitor:
         duration_s: float | None = None,
         t0_ns: int | None = None,
         rejoiner: Any = None,
+        reformer: Any = None,
         screen: Screen | None = None,
         design_period_s: float = 3.0,
     ) -> None:
@@ -232,6 +233,7 @@ class Monitor:
         self.duration_s = duration_s
         self.t0_ns = t0_ns
         self.rejoiner = rejoiner
+        self.reformer = reformer  # ground_station.reform.Reformer, stepped after the rejoiner
         self.screen = screen or Screen()
         self.design_period_s = design_period_s
         session, fleet, drops = station.session, station.fleet, station.drops
@@ -312,9 +314,11 @@ class Monitor:
         next_draw = 0.0
         try:
             while not st.stop_event.is_set():
-                if self.rejoiner is not None:
-                    self.rejoiner.step()
-                    for text in self.rejoiner.drain_events():
+                for helper in (self.rejoiner, self.reformer):
+                    if helper is None:
+                        continue
+                    helper.step()
+                    for text in helper.drain_events():
                         stamp = time.strftime("%H:%M:%S")
                         self.events.append(f"{stamp} {text}")
                         self.screen.event(text)

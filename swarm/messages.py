@@ -428,7 +428,7 @@ class LockstepGateReply(msgspec.Struct, forbid_unknown_fields=True, kw_only=True
     v: int = SCHEMA_VERSION
 
 
-EventKind = Literal["fault", "exit", "respawn", "recovered"]
+EventKind = Literal["fault", "exit", "respawn", "recovered", "lost", "back", "reform"]
 
 
 class FleetEvent(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -436,6 +436,11 @@ class FleetEvent(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     a scenario fault applied (kind "fault", action kill|stop|cont|restart), a process that exited
     on its own or was killed (kind "exit", with its exit code), an agent process started again
     (kind "respawn": --respawn or a restart fault) and back in the mission ("recovered").
+    From the ground station (source "ground", [recovery] on_agent_lost = "reform"): an agent
+    judged lost (kind "lost": its liveliness gone for lost_after_s), one seen back in the mission
+    ("back"), and each switch of the fleet to a new framework (kind "reform", action "switch":
+    acked by every member, `agents` fly `edges` from mission time `switch_s`, `added_edges` not
+    in the scenario; action "refused": nothing changed, detail says why).
 
     stamp_ns: when, on the run's clock (sim time in lockstep: the exact gate instant); t_s:
     mission time (since t0), None before the start."""
@@ -449,6 +454,11 @@ class FleetEvent(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     exit_code: int | None = None
     detail: str = ""
     source: str = "launcher"
+    switch_s: float | None = None  # reform: the mission time of the common switch
+    agents: list[int] = []  # reform: the members of the new framework
+    edges: list[tuple[int, int]] = []  # reform: its (tail, head) edges, 1-based
+    added_edges: list[tuple[int, int]] = []  # reform: those not in the scenario's framework
+    config_id: int | None = None  # reform: the members' new configuration
     v: int = SCHEMA_VERSION
 
 

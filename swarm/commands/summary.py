@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from swarm.recording.event_report import fault_lines
+from swarm.recording.recovery_report import recovery_lines
 from swarm.recording.safety_report import safety_lines
 
 __all__ = ["summarise"]
@@ -47,6 +48,7 @@ def summarise(report: dict) -> list[str]:
             f" {_fmt(lockstep.get('wall_span_s'))} s)" + (f", dropped vehicles {dropped}" if dropped else "")
         )
     lines += fault_lines(report.get("faults"))
+    lines += recovery_lines(report.get("recovery"))
     guard = report.get("safety") or {}
     if guard.get("limit_m") is not None or guard.get("geofence"):  # a scenario with [safety]
         lines += safety_lines(guard)

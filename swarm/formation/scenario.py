@@ -112,6 +112,7 @@ class _File(_Section):
     phases: list[dict[str, Any]] = []  # validated by swarm.formation.phases
     safety: dict[str, Any] | None = None  # validated by swarm.formation.safety
     faults: list[dict[str, Any]] = []  # validated by swarm.formation.faults
+    recovery: dict[str, Any] | None = None  # validated by swarm.formation.recovery
 
 
 AUTOPILOTS = ("px4", "ardupilot")
@@ -160,6 +161,7 @@ class Scenario:
     phases: tuple[Any, ...] = ()  # swarm.formation.phases.Phase, after the base (t = 0)
     safety: Any = None  # swarm.formation.safety.Safety ([safety]), or None: no limits
     faults: tuple[Any, ...] = ()  # swarm.formation.faults.Fault ([[faults]]), in time order
+    recovery: Any = None  # swarm.formation.recovery.Recovery ([recovery]), or None: "pause"
 
     @property
     def effective_hold_lead(self) -> float:
@@ -457,6 +459,10 @@ def _validate(file: _File, text: str, path: Path | None) -> Scenario:
         from swarm.formation.faults import attach_faults
 
         scenario = attach_faults(scenario, file.faults)
+    if file.recovery is not None:
+        from swarm.formation.recovery import attach_recovery
+
+        scenario = attach_recovery(scenario, file.recovery)
     return scenario
 
 

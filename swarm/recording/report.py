@@ -29,6 +29,7 @@ from swarm.formation import scaling
 from swarm.messages import DesignRecord
 from swarm.recording.event_report import fault_lines, fault_section
 from swarm.recording.phase_report import desired_for_pairs, mission_of, phase_lines, phase_section
+from swarm.recording.recovery_report import recovery_lines, recovery_section
 from swarm.recording.rundata import RunData, load_run
 from swarm.recording.safety_report import safety_lines, safety_section
 from swarm.recording.timing import lockstep_summary
@@ -465,6 +466,7 @@ def build_report(
             "phases": phase_section(run, mission) if mission is not None else None,
             "safety": safety_section(run),
             "faults": fault_section(run, geo),
+            "recovery": recovery_section(run),
             "loop": _loop(run),
             "messages": messages,
             "messages_total": {
@@ -562,6 +564,7 @@ def format_report(rep: dict[str, Any]) -> str:
         lines += phase_lines(rep["phases"])
     lines += safety_lines(rep.get("safety"))
     lines += fault_lines(rep.get("faults"))
+    lines += recovery_lines(rep.get("recovery"))
     loop = rep["loop"]
     if loop["agents_reporting"]:
         lat, age = loop["latency_ms"], loop["data_age_ms"]
