@@ -9,9 +9,10 @@ callback). Once the mission has started it watches the agents' liveliness on the
   to minimal rigidity) as one more phase of their configuration, uploaded to each with
   acknowledgement, which they all switch to on the same control tick (the [[phases]] switch:
   swarm/formation/phase_law.py). The mission goes on with the same motion and scaling.
-- an agent that was lost and is back in the mission (alive, "running" with the mission's t0)
-  rejoins at the next switch, REJOIN_AFTER_S later: every member and it get the scenario's own
-  framework again, the same way.
+- an agent that was lost and is alive again rejoins at the next switch, REJOIN_AFTER_S later
+  (later again, by as much, until its status says it flies the mission: "running" or "holding"
+  with the mission's t0, stamped after it came back): every member and it get the framework of
+  them all again (the scenario's own once every agent is back), the same way.
 If a member refuses or does not answer, the members that took the new configuration get their
 previous one back, and the fleet flies on as before (the lost agent's neighbours hold: "pause").
 Every switch, refusal, loss and return is a FleetEvent on swarm/<fleet>/events (source "ground").
@@ -43,7 +44,7 @@ __all__ = ["Reformer", "SWITCH_TICKS", "SWITCH_LEAD_S", "REJOIN_AFTER_S"]
 
 SWITCH_TICKS = 5  # lockstep: the switch this many control periods after the gate (agents need > 2)
 SWITCH_LEAD_S = 0.5  # real time: the switch this long after the decision (the upload's time)
-REJOIN_AFTER_S = 1.0  # an agent back in the mission rejoins this long after it was seen back
+REJOIN_AFTER_S = 2.0  # a lost agent alive again rejoins at a switch this long after (again, until it flies)
 
 
 @dataclass
@@ -62,8 +63,8 @@ class Switch:
     switch_s: float | None
     why: str
     agents: list[int]
-    edges: list[tuple[int, int]] = field(default_factory=list)
-    added_edges: list[tuple[int, int]] = field(default_factory=list)
+    edges: list[list[int]] = field(default_factory=list)  # 1-based (tail, head)
+    added_edges: list[list[int]] = field(default_factory=list)
     ok: bool = True
     detail: str = ""
 
@@ -164,24 +165,22 @@ class Reformer:
                 if aid not in self.gone_since:
                     self.gone_since[aid] = now
                     self._plan_loss(aid, now)
-            if aid in self.lost:
-                st = statuses.get(aid)
-                back = (
-                    aid in alive and st is not None and st.state in IN_MISSION_STATES
-                    and st.mission_t0_ns == self.t0_ns
-                )
-                if back and aid not in self.back_since:
-                    self.back_since[aid] = now
-                    self._say(f"agent {aid} is back in the mission: it rejoins at the next switch")
-                    self._event("back", now, process=f"agent{aid}", agent=aid,
-                                detail="alive and running in the mission again")
-                    self._plan(_Plan("back", [aid], now + round(REJOIN_AFTER_S * NS_PER_S)))
-                elif not back:
-                    self.back_since.pop(aid, None)
+            if aid in self.lost and aid in alive and aid not in self.back_since:
+                # Its token is back: it rejoins at a switch REJOIN_AFTER_S later, once it is
+                # flying the mission again (checked there, on the run's clock).
+                self.back_since[aid] = now
+                self._say(f"agent {aid} alive again at t = {self._mission_s(now):.3f} s: it rejoins at the next switch")
+                self._plan(_Plan("back", [aid], now + round(REJOIN_AFTER_S * NS_PER_S)))
+            elif aid not in alive:
+                self.back_since.pop(aid, None)
         for plan in list(self.plans):
-            if self.lockstep and plan.gate:
-                if self._gate_ns() != plan.due_ns:
+            if plan.gate and self._gate_ns() != plan.due_ns:
+                if self.station.clock.now_ns() <= plan.due_ns:
                     continue
+                # Sim time went past the gate without standing at it for us (another gate at the
+                # same instant was released first): switch now, as in real time.
+                self._say(f"the switch gate at t = {self._mission_s(plan.due_ns):.3f} s was missed: switching late")
+                plan.gate = False
             elif now < plan.due_ns:
                 continue
             self.plans.remove(plan)
@@ -243,13 +242,27 @@ class Reformer:
                 self._event("lost", now, process=f"agent{a}", agent=a,
                             detail=f"liveliness gone for lost_after_s = {self.recovery.lost_after_s:g} s")
         else:
-            back = [a for a in plan.agents if a in self.lost and a in self.back_since]
-            if not back:
+            ready, waiting = [], []
+            for a in plan.agents:
+                if a not in self.lost or a not in alive or a not in self.back_since:
+                    continue  # gone again (the loss logic has it) or back in already
+                st = statuses.get(a)
+                flying = (
+                    st is not None and st.state in IN_MISSION_STATES and st.mission_t0_ns == self.t0_ns
+                    and st.stamp_ns >= self.back_since[a]
+                )
+                (ready if flying else waiting).append(a)
+            if waiting:  # not flying the mission yet (e.g. taking off again after its failsafe)
+                self._plan(_Plan("back", waiting, now + round(REJOIN_AFTER_S * NS_PER_S)))
+            if not ready:
                 return
+            for a in ready:
+                self._event("back", now, process=f"agent{a}", agent=a, detail="alive and running in the mission again")
+            plan = _Plan("back", ready, plan.due_ns, plan.gate)
         # The members: every agent alive in the mission that is not lost, and the lost ones back.
         members = sorted(
             a for a in self.ids
-            if a in alive and (a not in self.lost or a in self.back_since)
+            if a in alive and (a not in self.lost or (plan.why == "back" and a in plan.agents))
         )
         if plan.gate:
             switch_ns = now + SWITCH_TICKS * self.period_ns
@@ -288,8 +301,8 @@ class Reformer:
         for a in members:
             self.lost.discard(a)
             self.back_since.pop(a, None)
-        edges = [(int(t) + 1, int(h) + 1) for t, h in sub.edges.tolist()]
-        added = [(a + 1, b + 1) for a, b in sub.added]
+        edges = [[int(t) + 1, int(h) + 1] for t, h in sub.edges.tolist()]
+        added = [[a + 1, b + 1] for a, b in sub.added]
         self.switches.append(Switch(self._mission_s(now), at_s, why, members, edges, added))
         plus = f", added {', '.join(f'{a}-{b}' for a, b in added)}" if added else ""
         self._say(

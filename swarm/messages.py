@@ -456,8 +456,8 @@ class FleetEvent(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     source: str = "launcher"
     switch_s: float | None = None  # reform: the mission time of the common switch
     agents: list[int] = []  # reform: the members of the new framework
-    edges: list[tuple[int, int]] = []  # reform: its (tail, head) edges, 1-based
-    added_edges: list[tuple[int, int]] = []  # reform: those not in the scenario's framework
+    edges: list[list[int]] = []  # reform: its (tail, head) edges, 1-based
+    added_edges: list[list[int]] = []  # reform: those not in the scenario's framework
     config_id: int | None = None  # reform: the members' new configuration
     v: int = SCHEMA_VERSION
 

@@ -104,15 +104,18 @@ class RunResult:
 LOCKSTEP_RUN_S = 14.0
 
 
-def lockstep_swarm_run(scenario: Path, out: Path, duration_s: float, prefix: str = "lrun") -> RunResult:
-    """One `swarm run SCENARIO --lockstep` (its own fleet name and ports) into `out`: a whole
-    multi-process run in simulated time, which a busy or frozen machine cannot bend."""
+def lockstep_swarm_run(
+    scenario: Path, out: Path, duration_s: float, prefix: str = "lrun", agents: int = 4
+) -> RunResult:
+    """One `swarm run SCENARIO --lockstep` (its own fleet name and ports for up to `agents`
+    agents) into `out`: a whole multi-process run in simulated time, which a busy or frozen
+    machine cannot bend."""
     fleet = new_fleet(prefix)
-    base = free_port_base(8)
+    base = free_port_base(2 * agents)
     argv = [
         PY, "-m", "swarm", "run", str(scenario), "--lockstep", "--out", str(out),
         "--duration", f"{duration_s:g}", "--fleet", fleet,
-        "--agent-port-base", str(base), "--plant-port-base", str(base + 4),
+        "--agent-port-base", str(base), "--plant-port-base", str(base + agents),
     ]
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=600, cwd=REPO)
     return RunResult(out, proc.returncode, proc.stdout, proc.stderr, fleet)

@@ -87,10 +87,10 @@ def test_recovery_defaults_and_good_values() -> None:
     assert parse_scenario(_with_recovery("")).recovery == Recovery("pause", 3.0)
     got = parse_scenario(_with_recovery('on_agent_lost = "reform"\nlost_after_s = 2\n')).recovery
     assert got == Recovery("reform", 2.0) and got.reform
-    for name in ("hexagon_reform", "octahedron_reform_3d"):
-        sc = load_scenario(bundled(name))
-        assert sc.recovery == Recovery("reform", 1.0)
-        assert [(f.at_s, f.agent, f.action) for f in sc.faults] == [(10.0, 3, "kill")]
+    hexagon, octahedron = (load_scenario(bundled(n)) for n in ("hexagon_reform", "octahedron_reform_3d"))
+    assert hexagon.recovery == octahedron.recovery == Recovery("reform", 1.0)
+    assert [(f.at_s, f.agent, f.action) for f in hexagon.faults] == [(10.0, 3, "kill")]
+    assert [(f.at_s, f.agent, f.action) for f in octahedron.faults] == [(2.0, 6, "stop"), (4.0, 6, "cont"), (10.0, 3, "kill")]
 
 
 def test_swarm_design_refuses_a_bad_recovery_before_anything_starts(tmp_path) -> None:
@@ -237,7 +237,7 @@ def test_the_returning_agent_gets_the_full_framework_at_the_next_switch() -> Non
 
 def test_fleet_events_carry_the_switch() -> None:
     ev = FleetEvent(stamp_ns=5, t_s=11.0, kind="reform", process="ground", action="switch", source="ground",
-                    switch_s=11.2, agents=[1, 2], edges=[(1, 2)], added_edges=[], config_id=3)
+                    switch_s=11.2, agents=[1, 2], edges=[[1, 2]], added_edges=[], config_id=3)
     assert msgspec.json.decode(msgspec.json.encode(ev), type=FleetEvent) == ev
 
 
@@ -246,7 +246,8 @@ def test_fleet_events_carry_the_switch() -> None:
 
 def _run(tmp_path_factory: pytest.TempPathFactory, name: str) -> RunResult:
     out = tmp_path_factory.mktemp("reform") / name
-    run = lockstep_swarm_run(bundled(name), out, load_scenario(bundled(name)).duration_s, prefix="rf")
+    sc = load_scenario(bundled(name))
+    run = lockstep_swarm_run(bundled(name), out, sc.duration_s, prefix="rf", agents=sc.n_agents)
     print(run.stdout[-4000:], run.stderr[-3000:])
     return run
 
@@ -294,7 +295,7 @@ def _rotation_rate(z: np.ndarray, t: np.ndarray, dims: int) -> float:
     return float(np.linalg.norm(total) / (t[-1] - t[0]))
 
 
-def _check_reform_run(run: RunResult, name: str) -> dict:
+def _check_reform_run(run: RunResult, name: str, expected: list[tuple[str, str, int | None, float]]) -> dict:
     sc = load_scenario(bundled(name))
     # Agent 3 died and did not come back: swarm run names it (exit 3), the others flew on.
     assert run.returncode == EXIT_DIED, run.stderr[-2000:]
@@ -302,27 +303,27 @@ def _check_reform_run(run: RunResult, name: str) -> dict:
     report = json.loads((run.out / "report.json").read_text())
     t0 = report["t0_ns"]
     events = _events(run)
-    seen = [(e.kind, e.action, e.agent, e.stamp_ns - t0) for e in events]
-    # The kill at its gate, the loss lost_after_s later, and the switch SWITCH_TICKS later, each
-    # on the exact sim instant.
+    # The faults at their gates, each loss lost_after_s later and its switch decided at that
+    # instant, each return at a gate: all on exact sim instants (in ns from t0).
+    seen = sorted((e.stamp_ns - t0, e.kind, e.action, e.agent) for e in events)
+    assert seen == sorted((round(at * NS), kind, action, agent) for kind, action, agent, at in expected), seen
+    switches = [e for e in events if e.kind == "reform"]
+    assert all(e.source == "ground" and e.action == "switch" for e in switches)
     period_ns = round(NS / sc.rate_hz)
-    lost_ns = 11 * NS
-    assert seen == [
-        ("fault", "kill", 3, 10 * NS), ("exit", "", 3, 10 * NS), ("lost", "", 3, lost_ns), ("reform", "switch", None, lost_ns),
-    ], seen
-    switch = events[-1]
-    assert switch.source == "ground" and switch.agents == [1, 2, 4, 5, 6]
-    assert switch.switch_s == pytest.approx(11.0 + 5 * period_ns / NS)
-    # Every survivor switched to the new phase on the switch tick itself, none before, none after.
+    for sw in switches:
+        assert round(sw.switch_s * NS) == sw.stamp_ns - t0 + 5 * period_ns  # SWITCH_TICKS after the gate
+    # Every member of a switch flies its new phase from the switch tick itself, not a tick earlier.
     controls = [decode(d, ControlReport) for _t, _l, _p, d in
                 iter_messages(run.mcap, [f"{keys.fleet_root(run.fleet)}/agent/*/control"])]
+    for number, sw in enumerate(switches, start=1):
+        switch_ns = t0 + round(sw.switch_s * NS)
+        for aid in sw.agents:
+            ticks = sorted(c.stamp_ns for c in controls if c.agent_id == aid and c.phase == number)
+            assert ticks and ticks[0] == switch_ns, (number, aid, [(t - t0) / NS for t in ticks[:1]])
+    switch = switches[-1]
+    assert switch.agents == [1, 2, 4, 5, 6]
     switch_ns = t0 + round(switch.switch_s * NS)
-    for aid in switch.agents:
-        mine = sorted((c.stamp_ns, c.phase) for c in controls if c.agent_id == aid)
-        first = next(stamp for stamp, phase in mine if phase == 1)
-        assert first == switch_ns, (aid, (first - t0) / NS)
-        assert all(phase == 1 for stamp, phase in mine if stamp >= switch_ns)
-        # ... and flies without holding from then on (nobody waits for the lost agent).
+    for aid in switch.agents:  # ... and nobody holds for the lost agent after the last one
         assert not any(c.holding for c in controls if c.agent_id == aid and c.stamp_ns > switch_ns)
     # From the truth: over the last 8 s the five keep their sub-shape (every pair's original
     # desired distance, scaled by 1 + s(t)) within 0.05 m and the designed rotation within 2%.
@@ -350,26 +351,37 @@ def _check_reform_run(run: RunResult, name: str) -> dict:
     assert rel < 0.02
     # report.json lists the switch and agrees with the truth.
     rec = report["recovery"]
-    (sw,) = rec["switches"]
-    assert sw["ok"] and sw["agents"] == [1, 2, 4, 5, 6] and sw["switch_s"] == switch.switch_s
+    assert [(s["ok"], s["agents"], s["switch_s"]) for s in rec["switches"]] == [
+        (True, e.agents, e.switch_s) for e in switches
+    ]
     held = rec["members_after_last_switch"]
     assert held["sub_shape_max_abs_error_m"] == pytest.approx(sub_err, rel=1e-6, abs=1e-9)
     assert held["angular_velocity_rad_s"]["relative_error"] == pytest.approx(rel, abs=1e-4)
     assert "re-formation at t = 11.000 s: agents 1,2,4,5,6" in run.stdout
-    return {"switch": switch, "sub_err": sub_err, "rel": rel}
+    return {"switch": switch, "switches": switches, "sub_err": sub_err, "rel": rel}
 
 
 @pytest.mark.slow
 @pytest.mark.lockstep
 def test_hexagon_survivors_reform_after_agent_3_is_killed(hexagon_run: RunResult) -> None:
-    got = _check_reform_run(hexagon_run, "hexagon_reform")
-    assert got["switch"].added_edges == [(4, 6), (2, 4)]
+    got = _check_reform_run(hexagon_run, "hexagon_reform", [
+        ("fault", "kill", 3, 10.0), ("exit", "", 3, 10.0), ("lost", "", 3, 11.0), ("reform", "switch", None, 11.0),
+    ])
+    assert got["switch"].added_edges == [[4, 6], [2, 4]]
     assert len(got["switch"].edges) == 7
 
 
 @pytest.mark.slow
 @pytest.mark.lockstep
 def test_octahedron_survivors_reform_after_agent_3_is_killed_3d(octahedron_run: RunResult) -> None:
-    got = _check_reform_run(octahedron_run, "octahedron_reform_3d")
-    assert got["switch"].added_edges == [(5, 6)]
-    assert len(got["switch"].edges) == 9
+    # Agent 6 stopped at 2 s is lost at 3 s (the others re-form without it), continued at 4 s it
+    # rejoins at the switch REJOIN_AFTER_S later with the full octahedron; then agent 3 is killed.
+    got = _check_reform_run(octahedron_run, "octahedron_reform_3d", [
+        ("fault", "stop", 6, 2.0), ("lost", "", 6, 3.0), ("reform", "switch", None, 3.0),
+        ("fault", "cont", 6, 4.0), ("back", "", 6, 6.0), ("reform", "switch", None, 6.0),
+        ("fault", "kill", 3, 10.0), ("exit", "", 3, 10.0), ("lost", "", 3, 11.0), ("reform", "switch", None, 11.0),
+    ])
+    first, back, last = got["switches"]
+    assert first.agents == [1, 2, 3, 4, 5] and first.added_edges == [[1, 2]]
+    assert back.agents == [1, 2, 3, 4, 5, 6] and back.added_edges == [] and len(back.edges) == 12
+    assert last.added_edges == [[5, 6]] and len(last.edges) == 9

@@ -134,6 +134,32 @@ def _phase_line(p: dict[str, Any]) -> str:
     )
 
 
+def _recovery_json(scenario: Scenario) -> dict[str, Any] | None:
+    """[recovery], and with "reform" the survivors' framework after the loss of each one agent."""
+    rec = scenario.recovery
+    if rec is None:
+        return None
+    out: dict[str, Any] = {"on_agent_lost": rec.on_agent_lost, "lost_after_s": rec.lost_after_s}
+    if rec.reform:
+        from swarm.formation.recovery import single_losses
+
+        out["without"] = [
+            {"agent": agent, "edges": int(len(sub.edges)), "added_edges": [[a + 1, b + 1] for a, b in sub.added]}
+            for agent, sub in single_losses(scenario)
+        ]
+    return out
+
+
+def _recovery_lines(doc: dict[str, Any] | None) -> str:
+    if doc is None:
+        return ""
+    lines = [f"\nrecovery: on_agent_lost {doc['on_agent_lost']!r} after {doc['lost_after_s']:g} s"]
+    for row in doc.get("without", []):
+        plus = ", ".join(f"{a}-{b}" for a, b in row["added_edges"]) or "none"
+        lines.append(f"  without agent {row['agent']}: {row['edges']} edges, added {plus}")
+    return "\n".join(lines)
+
+
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(
         prog="swarm design", description="Validate a scenario and print its design."
@@ -150,7 +176,9 @@ def main(argv: list[str]) -> int:
         return 2
     doc = design_json(scenario, design)
     doc["phases"] = [_phase_json(p) for p in scenario.phases]
+    doc["recovery"] = _recovery_json(scenario)
     text = format_design(doc) + "".join(f"\n{_phase_line(p)}" for p in doc["phases"])
+    text += _recovery_lines(doc["recovery"])
     print(json.dumps(doc, indent=2) if args.json else text)
     return 0
 

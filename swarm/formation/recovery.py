@@ -53,6 +53,7 @@ __all__ = [
     "parse_recovery",
     "survivor_framework",
     "check_reformable",
+    "single_losses",
     "added_edge_id",
     "reform_configs",
 ]
@@ -268,9 +269,11 @@ def _check_sub(scenario: Scenario, sub: SubFramework, what: str) -> None:
         )
 
 
-def check_reformable(scenario: Scenario) -> None:
-    """The loss of any one agent leaves a usable framework (ScenarioError names the agent)."""
+def single_losses(scenario: Scenario) -> list[tuple[int, SubFramework]]:
+    """(lost agent id, the survivors' framework) for the loss of each one agent; ScenarioError
+    names the agent whose loss leaves no usable framework."""
     n = scenario.n_agents
+    out = []
     for lost in range(n):
         what = f'recovery.on_agent_lost = "reform": without agent {lost + 1}'
         try:
@@ -278,6 +281,13 @@ def check_reformable(scenario: Scenario) -> None:
         except RigidityError as exc:
             raise ScenarioError(f"{what} the survivors cannot fly a rigid formation: {exc}") from None
         _check_sub(scenario, sub, what)
+        out.append((lost + 1, sub))
+    return out
+
+
+def check_reformable(scenario: Scenario) -> None:
+    """The loss of any one agent leaves a usable framework (ScenarioError names the agent)."""
+    single_losses(scenario)
 
 
 # --- the survivors' shares --------------------------------------------------------------------
