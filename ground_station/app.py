@@ -6,8 +6,9 @@ Run flow (`run`): validate and design the scenario (nothing is sent before it pa
 check the fleet (every scenario agent alive by liveliness; extras reported) -> publish the
 design -> upload every agent its own share (all must ack) -> takeoff (all must ack) -> wait
 until every agent reports "ready" -> start with a common t0 = now + start delay -> monitor
-until t0 + duration (rejoining agents that come back or fail mid-mission) -> stop (-> land
-with --land).
+until t0 + duration (rejoining agents that come back or fail mid-mission; with [recovery]
+on_agent_lost = "reform", re-forming the fleet around lost agents: ground_station/reform.py)
+-> stop (-> land with --land).
 
 Interrupts: SIGINT/SIGTERM set a stop event that every wait checks. In `run`, once the
 takeoff has been sent, an interrupt sends stop to the fleet before exiting (130): `run` owns

@@ -2,9 +2,8 @@
 
 `render_screen` / `summary_line` (snapshot in, text out) are pure functions over the
 snapshot that ground_station.snapshot.build_snapshot makes of the messages, unit-tested
-without Zenoh. `Monitor` is the thin
-loop around them: it polls the caches, runs the rejoiner, re-publishes the design, and writes
-a frame. On a TTY the frame is redrawn in place with ANSI escapes (no curses); otherwise one
+without Zenoh. `Monitor` is the thin loop around them: it polls the caches, runs the rejoiner
+(and the reformer), re-publishes the design, and writes a frame. On a TTY the frame is redrawn in place with ANSI escapes (no curses); otherwise one
 summary line per second goes out (CI, logs), plus one line per event.
 """
 

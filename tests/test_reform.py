@@ -93,7 +93,7 @@ def test_recovery_defaults_and_good_values() -> None:
     assert [(f.at_s, f.agent, f.action) for f in octahedron.faults] == [(2.0, 6, "stop"), (4.0, 6, "cont"), (10.0, 3, "kill")]
 
 
-def test_swarm_design_refuses_a_bad_recovery_before_anything_starts(tmp_path) -> None:
+def test_swarm_run_refuses_a_bad_recovery_before_anything_starts(tmp_path) -> None:
     import subprocess
 
     from support import PY
@@ -171,6 +171,36 @@ def test_survivors_that_cannot_be_rigid_are_refused_naming_them() -> None:
         survivor_framework(line, edges, [0, 1, 2])
     with pytest.raises(RigidityError, match="fewer than two agents"):
         survivor_framework(line, edges, [3])
+
+
+@pytest.mark.parametrize(("n", "dims", "seed"), [(6, 2, 0), (9, 2, 1), (6, 3, 0), (8, 3, 1)])
+def test_any_single_loss_of_a_minimally_rigid_framework_is_completed_with_exactly_its_rank_deficit(n, dims, seed) -> None:
+    from swarm.formation.graph import henneberg_framework
+    from swarm.formation.rigidity import required_rank
+
+    fw = henneberg_framework(n, dims, seed)
+    for lost in range(n):
+        members = [a for a in range(n) if a != lost]
+        sub = survivor_framework(fw.positions_m, fw.edges, members)
+        where = {a: k for k, a in enumerate(members)}
+        shape = fw.positions_m[members]
+        kept = np.array([[where[i], where[j]] for i, j in fw.edges[list(sub.kept)].tolist()], dtype=int).reshape(-1, 2)
+        deficit = required_rank(n - 1, dims) - (check_rigidity(shape, kept).rank if len(kept) else 0)
+        assert len(sub.added) == deficit, (lost, sub.added)
+        local, _ = sub.local()
+        report = check_rigidity(shape, local)
+        assert report.ok and report.minimally_rigid, (lost, report.problems)
+        # Shortest first: an added pair is never longer than a skipped pair that was free
+        # before it and would have raised the rank then (checked on the first added pair).
+        if sub.added:
+            a, b = sub.added[0]
+            first = np.linalg.norm(fw.positions_m[a] - fw.positions_m[b])
+            joined = {frozenset(map(int, e)) for e in fw.edges[list(sub.kept)].tolist()}
+            for x, y in itertools.combinations(members, 2):
+                if frozenset((x, y)) in joined or np.linalg.norm(fw.positions_m[x] - fw.positions_m[y]) >= first:
+                    continue
+                trial = np.vstack([kept, [[where[x], where[y]]]])
+                assert check_rigidity(shape, trial).rank == check_rigidity(shape, kept).rank, (lost, x, y)
 
 
 def test_added_edge_ids_are_distinct_and_after_the_scenarios() -> None:
