@@ -165,12 +165,16 @@ def _phase_marks(axes: list, run: RunData, geo: Geometry | None) -> None:
                 va="top", ha="left", fontsize=7)
 
 
-_EVENT_COLOURS = {"fault": "tab:red", "exit": "k", "respawn": "tab:blue", "recovered": "tab:green"}
+_EVENT_COLOURS = {
+    "fault": "tab:red", "exit": "k", "respawn": "tab:blue", "recovered": "tab:green",
+    "lost": "tab:orange", "back": "tab:cyan", "reform": "tab:purple",
+}
 
 
 def _event_marks(axes: list, run: RunData) -> None:
-    """Fleet events (swarm/<fleet>/events: faults, deaths, respawns, recoveries): a dotted line
-    at each, labelled on the error axis (report.json "faults" lists them)."""
+    """Fleet events (swarm/<fleet>/events: faults, deaths, respawns, recoveries, and the ground
+    station's losses, returns and re-formations, drawn at their switch instant): a dotted line
+    at each, labelled on the error axis (report.json "faults" and "recovery" list them)."""
     if run.t0_ns is None:
         return
     for ev in run.events:
@@ -178,9 +182,15 @@ def _event_marks(axes: list, run: RunData) -> None:
             continue
         t = (ev.stamp_ns - run.t0_ns) / 1e9
         colour = _EVENT_COLOURS.get(ev.kind, "tab:purple")
+        label = f"{ev.action or ev.kind} {ev.process}"
+        if ev.kind == "reform":
+            if ev.action != "switch" or ev.switch_s is None:
+                continue  # a refused re-formation changed nothing
+            t, label = ev.switch_s, "reform " + ",".join(map(str, ev.agents))
+        elif ev.kind in ("lost", "back"):
+            label = f"{ev.kind} {ev.process}"
         for ax in axes:
             ax.axvline(t, color=colour, ls=":", lw=1.2, alpha=0.9)
-        label = f"{ev.action or ev.kind} {ev.process}"
         axes[-1].text(t, 0.02, " " + label, transform=axes[-1].get_xaxis_transform(), rotation=90,
                       va="bottom", ha="right", fontsize=7, color=colour)
 
