@@ -87,10 +87,19 @@ def test_recovery_defaults_and_good_values() -> None:
     assert parse_scenario(_with_recovery("")).recovery == Recovery("pause", 3.0)
     got = parse_scenario(_with_recovery('on_agent_lost = "reform"\nlost_after_s = 2\n')).recovery
     assert got == Recovery("reform", 2.0) and got.reform
-    hexagon, octahedron = (load_scenario(bundled(n)) for n in ("hexagon_reform", "octahedron_reform_3d"))
-    assert hexagon.recovery == octahedron.recovery == Recovery("reform", 1.0)
+    names = ("hexagon_reform", "octahedron_reform_3d", "octahedron_rejoin_3d")
+    hexagon, octahedron, rejoin = (load_scenario(bundled(n)) for n in names)
+    assert hexagon.recovery == octahedron.recovery == rejoin.recovery == Recovery("reform", 1.0)
     assert [(f.at_s, f.agent, f.action) for f in hexagon.faults] == [(10.0, 3, "kill")]
-    assert [(f.at_s, f.agent, f.action) for f in octahedron.faults] == [(2.0, 6, "stop"), (4.0, 6, "cont"), (10.0, 3, "kill")]
+    assert [(f.at_s, f.agent, f.action) for f in octahedron.faults] == [(10.0, 3, "kill")]
+    assert [(f.at_s, f.agent, f.action) for f in rejoin.faults] == [(2.0, 6, "stop"), (4.0, 6, "cont"), (10.0, 3, "kill")]
+    # The 3D run of the tests (octahedron_rejoin_3d) is the acceptance scenario plus agent 6's
+    # loss and return: everything else is the same.
+    for field in ("positions_m", "edges", "initial_positions_m", "headings_rad"):
+        np.testing.assert_array_equal(getattr(octahedron, field), getattr(rejoin, field))
+    for field in ("gain", "velocity_m_s", "angular_velocity_rad_s", "scaling", "compensate_rotation",
+                  "duration_s", "rate_hz", "altitude_m", "neighbour_timeout_s"):
+        assert np.all(getattr(octahedron, field) == getattr(rejoin, field)), field
 
 
 def test_swarm_run_refuses_a_bad_recovery_before_anything_starts(tmp_path) -> None:
@@ -289,7 +298,7 @@ def hexagon_run(tmp_path_factory: pytest.TempPathFactory) -> RunResult:
 
 @pytest.fixture(scope="module")
 def octahedron_run(tmp_path_factory: pytest.TempPathFactory) -> RunResult:
-    return _run(tmp_path_factory, "octahedron_reform_3d")
+    return _run(tmp_path_factory, "octahedron_rejoin_3d")
 
 
 def _events(run: RunResult) -> list[FleetEvent]:
@@ -388,6 +397,7 @@ def _check_reform_run(run: RunResult, name: str, expected: list[tuple[str, str, 
     assert held["sub_shape_max_abs_error_m"] == pytest.approx(sub_err, rel=1e-6, abs=1e-9)
     assert held["angular_velocity_rad_s"]["relative_error"] == pytest.approx(rel, abs=1e-4)
     assert "re-formation at t = 11.000 s: agents 1,2,4,5,6" in run.stdout
+    assert (run.out / "formation.png").stat().st_size > 10_000  # the switches are marked in it
     return {"switch": switch, "switches": switches, "sub_err": sub_err, "rel": rel}
 
 
@@ -406,7 +416,7 @@ def test_hexagon_survivors_reform_after_agent_3_is_killed(hexagon_run: RunResult
 def test_octahedron_survivors_reform_after_agent_3_is_killed_3d(octahedron_run: RunResult) -> None:
     # Agent 6 stopped at 2 s is lost at 3 s (the others re-form without it), continued at 4 s it
     # rejoins at the switch REJOIN_AFTER_S later with the full octahedron; then agent 3 is killed.
-    got = _check_reform_run(octahedron_run, "octahedron_reform_3d", [
+    got = _check_reform_run(octahedron_run, "octahedron_rejoin_3d", [
         ("fault", "stop", 6, 2.0), ("lost", "", 6, 3.0), ("reform", "switch", None, 3.0),
         ("fault", "cont", 6, 4.0), ("back", "", 6, 6.0), ("reform", "switch", None, 6.0),
         ("fault", "kill", 3, 10.0), ("exit", "", 3, 10.0), ("lost", "", 3, 11.0), ("reform", "switch", None, 11.0),
