@@ -232,15 +232,18 @@ class Reformer:
     def _make(self, plan: _Plan, alive: set[int], statuses: dict[int, Any]) -> None:
         now = plan.due_ns if plan.gate else self._now_ns()
         if plan.why == "lost":
-            gone = [a for a in plan.agents if a not in alive and a in self.members]
+            gone = [a for a in plan.agents if a not in alive]
             if not gone:
                 self._say(f"agents {id_list(plan.agents)} back before lost_after_s: no switch")
                 return
             for a in gone:
-                self.lost.add(a)
                 self.gone_since.pop(a, None)
-                self._event("lost", now, process=f"agent{a}", agent=a,
-                            detail=f"liveliness gone for lost_after_s = {self.recovery.lost_after_s:g} s")
+                if a not in self.lost:
+                    self.lost.add(a)
+                    self._event("lost", now, process=f"agent{a}", agent=a,
+                                detail=f"liveliness gone for lost_after_s = {self.recovery.lost_after_s:g} s")
+            if not any(a in self.members for a in gone):
+                return  # an earlier switch left them out already (they were gone at it)
         else:
             ready, waiting = [], []
             for a in plan.agents:
@@ -297,6 +300,11 @@ class Reformer:
         self.configs.update(configs)
         if self.rejoiner is not None:
             self.rejoiner.configs.update(configs)
+        for a in sorted(self.members - set(members) - self.lost):
+            # Gone at this switch but not judged lost yet (its own lost_after_s runs on): it is
+            # out of the framework now, so it counts as lost, and comes back like one.
+            self.lost.add(a)
+            self._event("lost", now, process=f"agent{a}", agent=a, detail="not alive at the switch of the others")
         self.members = set(members)
         for a in members:
             self.lost.discard(a)
