@@ -18,19 +18,12 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/swarm demo --out runs/demo --overwrite
 
-# Two lanes at once: the multi-process tests (-m slow: whole runs, one after the other as always)
-# and beside them the ~460 others (one process each, a couple of CPU seconds at most), which
-# added ~100 s at the end when they ran in the same lane; the machine idles half the time
-# through the slow lane (waiting on real time). The fast lane's output follows the slow lane's.
+# Three lanes side by side (scripts/test_lanes.py): the real-time multi-process tests split by
+# file into two, and the lockstep ones (under nice: load only slows them) followed by the ~490
+# one-process tests. The first lane prints as it goes, the others when done; any failure fails.
 test: $(STAMP)
 	$(BIN)/python -m ruff check .
-	@fast_log=$$(mktemp); \
-	$(BIN)/python -m pytest -q -m "not slow" -p no:cacheprovider --durations=10 > $$fast_log 2>&1 & fast=$$!; \
-	$(BIN)/python -m pytest -q -m slow --durations=60; slow_rc=$$?; \
-	wait $$fast; fast_rc=$$?; \
-	echo "--- the fast lane (pytest -m 'not slow'), run beside the slow one:"; cat $$fast_log; rm -f $$fast_log; \
-	echo "make test: slow lane exit $$slow_rc, fast lane exit $$fast_rc"; \
-	test $$slow_rc -eq 0 && test $$fast_rc -eq 0
+	$(BIN)/python scripts/test_lanes.py
 
 # The whole-run accuracy tests with the raw steady-state maximum held to < 0.05 m too, stalls of
 # the machine included (make test leaves the 0.5 s after each stall out): for a quiet machine.

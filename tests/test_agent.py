@@ -266,6 +266,7 @@ def turned(tmp_path_factory):
 # --- the paper's motion -----------------------------------------------------------------------
 
 
+@pytest.mark.lockstep
 def test_paper_square_converges_to_the_papers_motion(paper_lockstep):
     """Judged in lockstep on the raw maximum (every frame of the window)."""
     m = paper_lockstep.metrics
@@ -355,6 +356,7 @@ def test_lifecycle_transitions_and_commands(paper):
 # --- headings, and a neighbour killed and restarted -------------------------------------------
 
 
+@pytest.mark.lockstep
 def test_initial_headings_do_not_change_the_formation_motion(paper_lockstep, turned_lockstep):
     """Lockstep runs of the same square, one with every vehicle on another heading: the law works
     in relative positions rotated into each body frame, so the world motion must not change

@@ -139,6 +139,7 @@ def stop_cont_run(tmp_path_factory: pytest.TempPathFactory) -> RunResult:
 
 
 @pytest.mark.slow
+@pytest.mark.lockstep
 def test_lockstep_stop_and_cont_happen_at_exact_sim_instants(stop_cont_run: RunResult) -> None:
     run = stop_cont_run
     report = _report(run)
@@ -188,6 +189,7 @@ def test_lockstep_stop_and_cont_happen_at_exact_sim_instants(stop_cont_run: RunR
 
 
 @pytest.mark.slow
+@pytest.mark.lockstep
 def test_events_are_marked_in_the_plot(stop_cont_run: RunResult) -> None:
     import matplotlib
 
@@ -209,6 +211,7 @@ def test_events_are_marked_in_the_plot(stop_cont_run: RunResult) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.lockstep
 def test_lockstep_kill_without_respawn_goes_on_and_names_the_dead(tmp_path: Path) -> None:
     run = _swarm_run(_faults((8.0, 2, "kill")), tmp_path / "kill", 12, "--lockstep", prefix="fkl")
     assert run.returncode == 3, run.stderr[-2000:]

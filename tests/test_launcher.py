@@ -22,6 +22,7 @@ pytestmark = pytest.mark.slow
 REAL_TIME_TOL_M = 0.25
 
 
+@pytest.mark.lockstep
 def test_lockstep_run_converges_on_the_raw_maximum(paper_lockstep_run):
     """The accuracy of a whole run, judged where the machine cannot bend it: in lockstep."""
     run = paper_lockstep_run

@@ -91,6 +91,7 @@ def busy_run(tmp_path_factory) -> RunResult:
     return run
 
 
+@pytest.mark.lockstep
 def test_two_runs_are_identical_frame_by_frame_even_on_a_busy_machine(quiet_run, busy_run):
     t0_a, truth_a, ctl_a = _mission(quiet_run.mcap)
     t0_b, truth_b, ctl_b = _mission(busy_run.mcap)
@@ -116,6 +117,7 @@ def test_two_runs_are_identical_frame_by_frame_even_on_a_busy_machine(quiet_run,
         assert form_a[key] == form_b[key], key
 
 
+@pytest.mark.lockstep
 def test_lockstep_agrees_with_the_sampled_simulation(quiet_run, tmp_path):
     out = tmp_path / "sim"
     proc = subprocess.run(
@@ -132,6 +134,7 @@ def test_lockstep_agrees_with_the_sampled_simulation(quiet_run, tmp_path):
     assert abs(run["rms_error_m"] - sim["rms_error_m"]) <= SIM_AGREEMENT_M
 
 
+@pytest.mark.lockstep
 def test_report_gives_the_real_time_factor_and_replay_verifies(quiet_run):
     lockstep = _report(quiet_run.out)["lockstep"]
     assert lockstep["period_s"] == pytest.approx(0.02)

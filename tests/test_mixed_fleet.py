@@ -34,6 +34,7 @@ def _mixed_run(tmp_path):
     return out, subprocess.run(argv, capture_output=True, text=True, timeout=600, cwd=REPO)
 
 
+@pytest.mark.lockstep
 def test_two_px4_and_two_ardupilot_fly_the_square_like_four_px4(paper_lockstep_run, tmp_path):
     out, proc = _mixed_run(tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:] + proc.stdout[-3000:]

@@ -104,6 +104,7 @@ def test_an_agent_in_flight_takes_only_later_phases():
 
 
 @pytest.mark.slow
+@pytest.mark.lockstep
 def test_phased_mission_lockstep_acceptance(tmp_path):
     """Spin 0.1 rad/s 10 s, translate 0.5 m/s 10 s, morph into a rhombus over 5 s on the move
     and hold it: 4 agent processes, plant, ground station, recorder, in lockstep sim time."""

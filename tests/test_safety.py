@@ -335,6 +335,7 @@ def test_the_plant_counts_pairs_and_fence_violations_in_its_truth():
 
 
 @pytest.mark.slow
+@pytest.mark.lockstep
 def test_neighbours_pushed_together_by_the_convergence_hold_before_the_limit(tmp_path):
     out = tmp_path / "guard"
     base = free_port_base(8)
