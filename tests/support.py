@@ -124,12 +124,13 @@ _compose_prepare: Child | None = None
 def start_compose_prepare(log_dir: Path) -> None:
     """scripts/compose_test.py --prepare in the background (podman, base image, wheels, image):
     on a fresh machine that is ~2 minutes, mostly downloads and unpacking, spent while the
-    first tests run. test_compose waits for it (compose_prepared) before its own runs."""
+    first tests run. test_compose waits for it (compose_prepared) before its own runs. Under
+    nice: the real-time tests running meanwhile get the cores first."""
     global _compose_prepare
     if _compose_prepare is None:
         log_dir.mkdir(parents=True, exist_ok=True)
         _compose_prepare = start(
-            [PY, str(REPO / "scripts" / "compose_test.py"), "--prepare", "--out", str(log_dir)],
+            ["nice", "-n", "10", PY, str(REPO / "scripts" / "compose_test.py"), "--prepare", "--out", str(log_dir)],
             name="compose-prepare", log=log_dir / "prepare.log", cwd=REPO,
         )
 
