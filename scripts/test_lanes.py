@@ -9,7 +9,8 @@
   first when both want them; the fast session runs at normal priority.
 
 The first lane prints as it goes; the others print when they are done. Each lane has its own
---basetemp. The exit code is non-zero when any lane failed, and the summary names it."""
+--basetemp. The exit code is non-zero when any lane failed, and the summary names it (the tests' files
+are then kept, under the --basetemp root it prints)."""
 
 from __future__ import annotations
 
@@ -128,10 +129,10 @@ def main() -> int:
         verdict = "FAILED" if lane.name in failed else "passed"
         print(f"  {lane.name:12s} {verdict}  wall {lane.wall_s:.0f} s")
     print(f"  all lanes: wall {time.monotonic() - start:.0f} s")
-    shutil.rmtree(base, ignore_errors=True)
     if failed:
-        print(f"make test: FAILED in lane(s) {', '.join(failed)}")
+        print(f"make test: FAILED in lane(s) {', '.join(failed)}; the tests' files are kept in {base}")
         return 1
+    shutil.rmtree(base, ignore_errors=True)
     return 0
 
 
