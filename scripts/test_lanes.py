@@ -9,7 +9,7 @@
   first when both want them; the fast session runs at normal priority.
 
 The first lane prints as it goes; the others print when they are done. Each lane has its own
---basetemp. The exit code is non-zero when any lane failed, and the summary names it (the tests' files
+--basetemp and its own Zenoh scouting group. The exit code is non-zero when any lane failed, and the summary names it (the tests' files
 are then kept, under the --basetemp root it prints)."""
 
 from __future__ import annotations
@@ -26,6 +26,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+from swarm.net.session import SCOUTING_ENV  # noqa: E402
 
 # The second real-time lane, by file (R5 of 2026-12-22: ~400 s of the ~930 s of real-time tests).
 REAL_TIME_2 = [
@@ -89,20 +91,28 @@ def _script(lane: Lane, base: Path) -> str:
     return "\n".join(lines)
 
 
+def _scouting_group(index: int) -> str:
+    """Each lane's Zenoh peers scout in a multicast group of their own (swarm/net/session.py):
+    fleets of different lanes, or of other sessions on the machine, never mesh together. In
+    the 2026-12-22 rehearsal S2 an agent of one lane held 28 TCP sessions, among them every
+    process of another session's fleet, and whole runs that start a fleet timed out."""
+    return f"224.0.0.224:{7950 + (os.getpid() % 10) * 4 + index}"
+
+
 def main() -> int:
     base = Path(tempfile.mkdtemp(prefix="swarm-lanes-"))
     all_lanes = lanes()
     start = time.monotonic()
     procs: dict[str, subprocess.Popen] = {}
     logs: dict[str, Path] = {}
-    for lane in all_lanes:
+    for index, lane in enumerate(all_lanes):
         out = None
         if not lane.live:
             logs[lane.name] = base / f"{lane.slug}.log"
             out = open(logs[lane.name], "w")  # noqa: SIM115 (the child holds it; closed below)
         procs[lane.name] = subprocess.Popen(
             ["bash", "-c", _script(lane, base)], cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
-            start_new_session=True,
+            start_new_session=True, env={**os.environ, SCOUTING_ENV: _scouting_group(index)},
         )
         if out is not None:
             out.close()

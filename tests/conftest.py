@@ -4,6 +4,7 @@ The helpers behind them live in support.py."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import tempfile
 from collections.abc import Iterator
@@ -23,6 +24,15 @@ from support import (
     start_compose_prepare,
     stop_compose_prepare,
 )
+
+from swarm.net.session import SCOUTING_ENV
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """This pytest session's peers scout in a multicast group of their own (unless the
+    environment names one: scripts/test_lanes.py gives each lane its own), so that fleets
+    started by other test sessions, or by anyone else on the machine, never mesh with ours."""
+    os.environ.setdefault(SCOUTING_ENV, f"224.0.0.224:{7450 + os.getpid() % 500}")
 
 
 def _container_run(item: pytest.Item) -> bool:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import time
 
@@ -12,6 +13,7 @@ from support import PY, REPO, free_port_base, new_fleet, wait_for
 from swarm.errors import NoAgentError, TransportError
 from swarm.messages import AgentConfig, AgentState, CommandAck, FleetCommand, encode
 from swarm.net import keys, transport
+from swarm.net import session as session_module
 
 PEER = [PY, str(REPO / "tests" / "peer_tool.py")]
 
@@ -111,6 +113,38 @@ def test_two_fleets_do_not_see_each_other(session, procs):
     wait_for(lambda: cache_a.poll().get(1), 20, "fleet a's agent")
     time.sleep(0.5)
     assert set(cache_a.poll()) == {1}
+
+
+@pytest.mark.slow
+def test_a_scouting_group_keeps_peers_apart(session, procs):
+    """A peer that scouts in another multicast group ($SWARM_ZENOH_SCOUTING) is not found, one in
+    ours is: experiments on one machine, or the lanes of `make test`, stay apart."""
+    ours = session_module.scouting_group()
+    host, _, port = ours.rpartition(":")
+    other = f"{host}:{int(port) + 1000}"
+    fleet = new_fleet("grp")
+    cache, _ = _states(session, fleet)
+    apart = procs.start("other", PEER + [fleet, "2"], env={session_module.SCOUTING_ENV: other})
+    procs.start("ours", PEER + [fleet, "1"], env={session_module.SCOUTING_ENV: ours})
+    wait_for(lambda: cache.poll().get(1), 20, "the agent in our group")
+    time.sleep(1.0)
+    assert set(cache.poll()) == {1}, f"ours {ours}, other {other}: {sorted(cache.poll())}"
+    assert apart.alive(), procs.log("other")[-2000:]  # publishing all along, in its own group
+
+
+@pytest.mark.parametrize("value", ["7450", "10.0.0.1:7450", "224.0.0.224:0", "224.0.0.224:x", "lo:7450"])
+def test_a_bad_scouting_group_is_refused_naming_the_variable(value, monkeypatch):
+    monkeypatch.setenv(session_module.SCOUTING_ENV, value)
+    with pytest.raises(TransportError, match=f"SWARM_ZENOH_SCOUTING={value!r}"):
+        session_module.scouting_group()
+
+
+def test_the_scouting_group_defaults_to_zenohs(monkeypatch):
+    monkeypatch.delenv(session_module.SCOUTING_ENV, raising=False)
+    assert session_module.scouting_group() == "224.0.0.224:7446"
+    monkeypatch.setenv(session_module.SCOUTING_ENV, " 224.0.0.225:7460 ")
+    assert session_module.scouting_group() == "224.0.0.225:7460"
+    assert os.environ[session_module.SCOUTING_ENV].strip() == "224.0.0.225:7460"
 
 
 @pytest.mark.slow

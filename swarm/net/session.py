@@ -2,15 +2,17 @@
 
 `zenoh_config` is the one place a Zenoh Config is built. Default: peer mode, multicast
 scouting on the loopback interface only and listening on 127.0.0.1, so every Zenoh program on
-the machine finds the fleet and nothing leaks onto the LAN. Multi-host runs use client mode
-and `--connect` to a router (`swarm router`). `add_zenoh_args` gives every executable the same
-flags and `ZenohOptions.from_args` reads them; `open_session` opens a session (a context
-manager). swarm.net.transport re-exports all four.
+the machine finds the fleet and nothing leaks onto the LAN; $SWARM_ZENOH_SCOUTING moves the
+scouting to another multicast group (scouting_group), to keep experiments on one machine apart.
+Multi-host runs use client mode and `--connect` to a router (`swarm router`). `add_zenoh_args`
+gives every executable the same flags and `ZenohOptions.from_args` reads them; `open_session`
+opens a session (a context manager). swarm.net.transport re-exports all four.
 """
 
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
 import os
 from dataclasses import dataclass, field
@@ -20,7 +22,7 @@ import zenoh
 
 from swarm.errors import TransportError
 
-__all__ = ["ZenohOptions", "add_zenoh_args", "zenoh_config", "open_session"]
+__all__ = ["SCOUTING_ENV", "ZenohOptions", "add_zenoh_args", "open_session", "scouting_group", "zenoh_config"]
 
 # The router runs on Zenoh's defaults (lease 10 s, wait_before_close 5 s). The whole-suite router
 # stall after a client was blackholed (2.5-10 s) was not these settings (a 2 s or 5 s lease, a 1 s
@@ -28,8 +30,29 @@ __all__ = ["ZenohOptions", "add_zenoh_args", "zenoh_config", "open_session"]
 # routers ran on the agent's one-worker ZENOH_RUNTIME, leaked into pytest's environment
 # (agent_proc.AGENT_ENVIRONMENT says why the agent's TX now has its own worker).
 
-# Machine-local discovery: multicast scouting on loopback. The group is Zenoh's default.
+# Machine-local discovery: multicast scouting on loopback, in Zenoh's default group unless
+# SWARM_ZENOH_SCOUTING (ADDRESS:PORT, an IPv4 multicast address) names another. Peers that scout
+# in different groups do not find each other: experiments on one machine (or the lanes of
+# `make test`) stay apart instead of meshing into one network of every peer on the machine.
+SCOUTING_ENV = "SWARM_ZENOH_SCOUTING"
 _MULTICAST_ADDRESS = "224.0.0.224:7446"
+
+
+def scouting_group() -> str:
+    """The multicast group peers scout in: $SWARM_ZENOH_SCOUTING or Zenoh's default."""
+    value = os.environ.get(SCOUTING_ENV, "").strip()
+    if not value:
+        return _MULTICAST_ADDRESS
+    host, sep, port = value.rpartition(":")
+    try:
+        ok = bool(sep) and ipaddress.IPv4Address(host).is_multicast and 0 < int(port) < 65536
+    except ValueError:
+        ok = False
+    if not ok:
+        raise TransportError(
+            f"{SCOUTING_ENV}={value!r}: want ADDRESS:PORT with an IPv4 multicast address, e.g. 224.0.0.224:7450"
+        )
+    return value
 
 
 @dataclass(frozen=True)
@@ -103,7 +126,7 @@ def zenoh_config(opts: ZenohOptions, *, lease_ms: int | None = None) -> zenoh.Co
         conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
         if multicast:
             conf.insert_json5("scouting/multicast/interface", json.dumps("lo"))
-            conf.insert_json5("scouting/multicast/address", json.dumps(_MULTICAST_ADDRESS))
+            conf.insert_json5("scouting/multicast/address", json.dumps(scouting_group()))
         # Routers and clients gossip; peers on loopback find each other by multicast.
         conf.insert_json5("scouting/gossip/enabled", json.dumps(True))
         # States are express (one batch each): with the default 2-batch queue a process that
