@@ -149,7 +149,24 @@ def start(
     finally:
         if out is not None:
             out.close()
+    _pass_on_niceness(popen.pid)
     return Child(label, popen, Path(log) if log is not None else None)
+
+
+def _pass_on_niceness(pid: int) -> None:
+    """A child in a new session is a new scheduler autogroup (Linux, kernel.sched_autogroup_enabled
+    = 1, Debian's default), and an autogroup's own nice is 0: the niceness the child inherits
+    then only ranks it against its own session's processes, not against anyone else's. Give
+    its autogroup this process's niceness, so that `nice swarm run ...` (or make test's niced
+    lane) yields the cores to the rest of the machine as asked."""
+    niceness = os.nice(0)
+    if niceness <= 0:
+        return
+    try:
+        with open(f"/proc/{pid}/autogroup", "w") as f:
+            f.write(str(niceness))
+    except OSError:
+        pass  # not Linux, no autogroups, or the child is gone already
 
 
 def stop_all(children: Iterable[Child], grace_s: float = DEFAULT_GRACE_S) -> dict[str, int | None]:

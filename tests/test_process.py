@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -185,3 +186,24 @@ def test_the_pid_reuse_guard_never_signals_a_reaped_child(tmp_path: Path):
 def test_a_missing_program_is_an_error_naming_the_child(tmp_path: Path):
     with pytest.raises(ProcessError, match="ghost: cannot start"):
         start([str(tmp_path / "no-such-program")], name="ghost")
+
+
+def test_a_niced_parent_passes_its_niceness_to_the_childs_autogroup(tmp_path: Path):
+    """A child leads a new session, so (with scheduler autogroups, Debian's default) it gets an
+    autogroup of its own whose nice is 0 unless start() passes the parent's on: without that,
+    `nice swarm run` would compete with the rest of the machine at full weight."""
+    script = tmp_path / "spawn.py"
+    script.write_text(
+        "import sys\n"
+        "from swarm.process import start\n"
+        "c = start([sys.executable, '-c', 'import time; time.sleep(5)'], name='s')\n"
+        "print(open(f'/proc/{c.pid}/autogroup').read().split()[-1], flush=True)\n"
+        "c.stop()\n"
+    )
+    if not Path("/proc/self/autogroup").exists():
+        pytest.skip("this kernel has no scheduler autogroups")
+    for niceness, want in ((7, "7"), (0, "0")):
+        out = subprocess.run(["nice", "-n", str(niceness), sys.executable, str(script)],
+                             capture_output=True, text=True, timeout=30, cwd=Path(__file__).parent.parent)
+        assert out.returncode == 0, out.stderr
+        assert out.stdout.strip() == want, (niceness, out.stdout, out.stderr)
