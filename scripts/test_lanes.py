@@ -77,7 +77,10 @@ def lanes() -> list[Lane]:
 
 def _script(lane: Lane, base: Path) -> str:
     """The lane's pytest sessions one after the other; the shell exits non-zero when any failed
-    and says which."""
+    and says which. The shell leads a process group of its own but stays in our session: a new
+    session would be a new scheduler autogroup, inside which `nice` ranks only the lane's own
+    processes (swarm.process.start passes a niced parent's niceness on to the autogroups of the
+    children it starts)."""
     lines = ["rc=0"]
     for i, step in enumerate(lane.steps):
         argv = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
@@ -112,7 +115,7 @@ def main() -> int:
             out = open(logs[lane.name], "w")  # noqa: SIM115 (the child holds it; closed below)
         procs[lane.name] = subprocess.Popen(
             ["bash", "-c", _script(lane, base)], cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
-            start_new_session=True, env={**os.environ, SCOUTING_ENV: _scouting_group(index)},
+            process_group=0, env={**os.environ, SCOUTING_ENV: _scouting_group(index)},
         )
         if out is not None:
             out.close()
