@@ -14,18 +14,21 @@ from typing import Any
 __all__ = ["AGENT_ENVIRONMENT", "AgentOptions", "main", "run", "set_agent_environment"]
 
 # Read once, when numpy and pymavlink are first imported and when the first Zenoh session opens:
-# one OpenBLAS thread (the agent's vectors have 2-3 elements), two Zenoh worker threads (an agent
-# has a handful of keys: acc, rx and net handed over to app) and pymavlink's `common` dialect (all
+# one OpenBLAS thread (the agent's vectors have 2-3 elements), few Zenoh worker threads (an agent
+# has a handful of keys: acc and net handed over to app) and pymavlink's `common` dialect (all
 # the link uses) instead of the `all` dialect mavutil loads by default. The environment still wins.
-# TX has a worker of its own: closing a transport whose peer vanished without a FIN (out of
-# radio range, a cut cable) flushes into the dead socket for seconds on the TX runtime, and with
-# TX handed over to app that held the session's only worker, so nothing was received or sent,
-# keep-alives included (tests/router_stall.py with this runtime's old value in a router: 2.52 s
-# routing nothing in each of 3 trials; with TX on its own worker 0.04 s, as on Zenoh's defaults).
+# TX has a worker of its own and RX two: closing a transport whose peer vanished without a FIN
+# (out of radio range, a cut cable) flushes into the dead socket for seconds, and it holds the
+# worker it runs on, so nothing else on that runtime moved, keep-alives included. With this
+# runtime in a router (tests/router_stall.py --router-env ZENOH_RUNTIME=..., 2026-12-22):
+#   TX and RX handed over to app (the first value): 2.52 s routing nothing, 3 of 3 trials;
+#   TX on its own worker, RX handed over: 2.5-5 s in 3 of 4 trials (it had passed 2 of 2 before);
+#   TX and RX on one worker each (net too): 2.4-5 s in 5 of 6;
+#   TX on its own, RX on two workers (this value): 0.06-0.09 s in 7 of 7, as on Zenoh's defaults.
 AGENT_ENVIRONMENT = {
     "OPENBLAS_NUM_THREADS": "1",
     "ZENOH_RUNTIME": "(app:(worker_threads:1),acc:(handover:app),tx:(worker_threads:1),"
-    "rx:(handover:app),net:(handover:app))",
+    "rx:(worker_threads:2),net:(handover:app))",
     "MAVLINK_DIALECT": "common",
 }
 
