@@ -202,7 +202,10 @@ def test_a_niced_parent_passes_its_niceness_to_the_childs_autogroup(tmp_path: Pa
     )
     if not Path("/proc/self/autogroup").exists():
         pytest.skip("this kernel has no scheduler autogroups")
-    for niceness, want in ((7, "7"), (0, "0")):
+    base = os.nice(0)  # make test may run at another niceness (a rehearsal at -10)
+    for niceness in (19, 0):
+        effective = min(base + niceness, 19)
+        want = str(effective) if effective > 0 else "0"
         out = subprocess.run(["nice", "-n", str(niceness), sys.executable, str(script)],
                              capture_output=True, text=True, timeout=30, cwd=Path(__file__).parent.parent)
         assert out.returncode == 0, out.stderr

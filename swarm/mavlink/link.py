@@ -172,6 +172,7 @@ class VehicleLink(VehicleCommands):
         self._local: Any = None
         self._local_stamp_ns = 0
         self._local_recv_ns = 0
+        self._published_boot_ms: int | None = None  # the LOCAL_POSITION_NED instant last published
         self._global: Any = None
         self._attitude: Any = None
         self._origin = OriginEstimate()
@@ -343,7 +344,12 @@ class VehicleLink(VehicleCommands):
             self._local = msg
             self._local_recv_ns = recv_ns
             self._local_stamp_ns = self._stamp(msg.time_boot_ms, recv_ns)
-            self._publish_state(recv_ns, from_local=True)
+            if int(msg.time_boot_ms) != self._published_boot_ms:
+                self._publish_state(recv_ns, from_local=True)
+            # else: a repeat of the instant already published (a lockstep plant repeats its
+            # telemetry while sim time stands). Published again it would carry the ATTITUDE and
+            # the origin samples that came after the first copy: a second, different state with
+            # the same stamp, and which of the two a neighbour holds would depend on wall time.
         elif kind == "GLOBAL_POSITION_INT":
             self._global = msg
             loc = self._local
@@ -425,6 +431,7 @@ class VehicleLink(VehicleCommands):
             ned = (float(loc.x), float(loc.y), float(loc.z))
             vel = (float(loc.vx), float(loc.vy), float(loc.vz))
             stamp, boot_ms = self._local_stamp_ns, int(loc.time_boot_ms)
+            self._published_boot_ms = boot_ms
         else:
             ned = (float(loc.x), float(loc.y), float(loc.z)) if loc is not None else (math.nan,) * 3
             vel = (glo.vx / 100.0, glo.vy / 100.0, glo.vz / 100.0)
