@@ -39,6 +39,7 @@ from agent_proc.exchange import StateExchange
 from agent_proc.fleet_commands import FleetCommands
 from agent_proc.lifecycle import OFFBOARD_PHASES, Phase
 from agent_proc.lockstep_loop import LockstepLoop
+from agent_proc.pause_sync import PauseSync
 from swarm.clock import NS_PER_S, Clock, WallClock
 from swarm.errors import SwarmError, VehicleError, WireError
 from swarm.formation import control, phase_law
@@ -93,7 +94,7 @@ class AgentOptions:
     lockstep_timeout_s: float = 5.0  # wall seconds to wait for a neighbour's state of this tick
 
 
-class Agent(FleetCommands, LockstepLoop):
+class Agent(FleetCommands, LockstepLoop, PauseSync):
     """The lifecycle and the loop. Construct with an open session and an open vehicle link.
 
     Use as a context manager (or call shutdown()): leaving it leaves the vehicle as on_exit
@@ -166,6 +167,7 @@ class Agent(FleetCommands, LockstepLoop):
             self.liveliness = keep(transport.LivelinessWatcher(session, f, "agent"))
             self.token = keep(transport.declare_alive(session, f, "agent", me))
             self.queryable = keep(transport.serve_config(session, f, me, self._on_config))
+            self._open_pause(keep)  # the fleet-wide pause (agent_proc.pause_sync)
             # Constructed: keep them open past this block (a failure above releases them).
             self._endpoints = endpoints.pop_all()
         link.on_state = self._on_vehicle_state
@@ -383,17 +385,10 @@ class Agent(FleetCommands, LockstepLoop):
             alive = self.liveliness.alive()
         not_alive = [n for n in phase_law.all_neighbours(cfg) if str(n) not in alive]
         control_ns = self.clock.now_ns()
-        out = control.compute_command(
-            cfg,
-            own,
-            neighbours,
-            control_ns,
-            self.t0_ns,
-            not_alive=not_alive,
-            hold_reason=control.COMMANDED_HOLD if self.commanded_hold else "",
-        )
+        out = self._compute_paused(cfg, own, neighbours, control_ns, not_alive)
         self.link.send_velocity_body(out.command_body_m_s)
         sent_ns = self.clock.now_ns()
+        self._pause_publish(control_ns)
         period_s = (
             (control_ns - self._prev_control_ns) / 1e9 if self._prev_control_ns is not None else 0.0
         )
@@ -429,6 +424,7 @@ class Agent(FleetCommands, LockstepLoop):
             ),
             command_clipped=out.clipped,
             phase=out.phase,
+            mission_t0_ns=self._mission_t0_ns,
         )
         self.control_pub.put(report)
 

@@ -29,6 +29,7 @@ __all__ = [
     "NeighbourInput",
     "ControlReport",
     "AgentStatus",
+    "PauseWish",
     "ConfigEdge",
     "PhaseEdge",
     "ConfigPhase",
@@ -180,6 +181,34 @@ class ControlReport(_Msg, kw_only=True):
     timing: LoopTiming
     command_clipped: bool = False  # the law's output exceeded config.max_speed_m_s and was scaled down
     phase: int = 0  # the mission phase this tick flew (0: the base configuration, ConfigPhase.phase)
+    # The tick's mission epoch: stamp_ns - t_s, i.e. t0 plus the fleet pauses so far (None: t0).
+    mission_t0_ns: StampNs | None = None
+
+
+class PauseWish(_Msg, kw_only=True):
+    """One agent's part of the fleet-wide pause (swarm/<fleet>/agent/<id>/pause).
+
+    wishing: this agent holds for a stale or lost neighbour or a ground hold (cause says which),
+    since since_ns, when its mission clock read mission_ns; clear_ns: when its last wish ended.
+    anchor_*: its mission clock, mission(t) = anchor_mission_ns + (t - anchor_ns) while the fleet
+    is not paused (anchor_ns = t0 until the first resume, then the resume instant); paused: it
+    holds for the fleet pause now (then it publishes every tick). t0_ns: the mission it is in.
+    """
+
+    v: int = SCHEMA_VERSION
+    agent_id: AgentId
+    seq: int
+    stamp_ns: StampNs
+    t0_ns: StampNs
+    wishing: bool = False
+    cause: str = ""
+    since_ns: StampNs = 0
+    mission_ns: int = 0
+    clear_ns: StampNs | None = None
+    anchor_mission_ns: int = 0
+    anchor_ns: StampNs = 0
+    paused: bool = False
+    resume_at_ns: StampNs | None = None
 
 
 
@@ -403,6 +432,7 @@ MESSAGE_TYPES: dict[str, type] = {
     "AgentState": AgentState,
     "ControlReport": ControlReport,
     "AgentStatus": AgentStatus,
+    "PauseWish": PauseWish,
     "AgentConfig": AgentConfig,
     "ConfigAck": ConfigAck,
     "FleetCommand": FleetCommand,

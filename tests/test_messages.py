@@ -43,6 +43,8 @@ def _examples() -> list[msgspec.Struct]:
             edges=[m.DesignEdge(id=1, tail=1, head=2, distance=15.0,
                                 mu=m.MuComponents(), mu_tilde=m.MuComponents())],
         ),
+        m.PauseWish(agent_id=2, seq=3, stamp_ns=5, t0_ns=1, wishing=True, cause="ground hold",
+                    since_ns=4, mission_ns=3, anchor_ns=1, paused=True),
         m.ClockSample(stamp_ns=1, step=0, period_ns=20_000_000, speed=None, members=[1], dropped=[]),
         m.TruthFrame(stamp_ns=1, t=None, vehicles=[
             m.TruthVehicle(id=1, position=[0.0, 0.0, -10.0], velocity=[0.0, 0.0, 0.0], yaw=0.0)]),

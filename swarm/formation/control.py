@@ -70,12 +70,14 @@ __all__ = [
     "state_problem",
     "replay_command",
     "COMMANDED_HOLD",
+    "FLEET_PAUSE",
     "ALTITUDE_GAIN_PER_S",
     "MAX_CLIMB_M_S",
     "VALIDATION_HORIZON_S",
 ]
 
 COMMANDED_HOLD = "commanded hold"
+FLEET_PAUSE = "fleet pause"  # the hold of the fleet-wide pause (swarm.formation.pause)
 ALTITUDE_GAIN_PER_S = 1.5  # vertical P gain: m/s of climb per m of altitude error
 MAX_CLIMB_M_S = 3.0  # PX4's default MPC_Z_VEL_MAX_UP
 VALIDATION_HORIZON_S = 3600.0  # an agent does not know the mission length: one hour covers it
@@ -423,7 +425,8 @@ def replay_command(
     """Recompute a recorded tick from the recorded states it names (for replay --verify).
 
     find_state returns the AgentState with that agent_id, seq and stamp_ns (None if it was not
-    recorded; the tick then holds, as it did live if that neighbour was missing).
+    recorded; the tick then holds, as it did live if that neighbour was missing). t0_ns: the
+    tick's mission epoch (ControlReport.mission_t0_ns when recorded: t0 plus the fleet pauses).
     """
     own = find_state(report.own_state)
     if own is None:
@@ -443,5 +446,5 @@ def replay_command(
         report.stamp_ns,
         t0_ns,
         not_alive=report.stale_neighbours,
-        hold_reason=commanded if commanded.startswith(COMMANDED_HOLD) else "",
+        hold_reason=commanded if commanded.startswith((COMMANDED_HOLD, FLEET_PAUSE)) else "",
     )

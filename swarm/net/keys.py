@@ -5,6 +5,7 @@ Layout (docs/design.md):
     swarm/<fleet>/agent/<id>/control      control report
     swarm/<fleet>/agent/<id>/status       lifecycle status
     swarm/<fleet>/agent/<id>/ack          acknowledgement of fleet commands
+    swarm/<fleet>/agent/<id>/pause        its part of the fleet-wide pause (PauseWish)
     swarm/<fleet>/agent/<id>/config       queryable: configuration upload
     swarm/<fleet>/agent/<id>/config/active   the configuration in force (published on accept)
     swarm/<fleet>/cmd                     fleet commands
@@ -29,6 +30,8 @@ __all__ = [
     "agent_control",
     "agent_status",
     "agent_ack",
+    "agent_pause",
+    "all_agent_pauses",
     "agent_config",
     "agent_config_active",
     "all_agent_states",
@@ -89,6 +92,14 @@ def agent_status(fleet: str, agent_id: int) -> str:
 
 def agent_ack(fleet: str, agent_id: int) -> str:
     return f"{_agent(fleet, agent_id)}/ack"
+
+
+def agent_pause(fleet: str, agent_id: int) -> str:
+    return f"{_agent(fleet, agent_id)}/pause"
+
+
+def all_agent_pauses(fleet: str) -> str:
+    return f"{_agent(fleet, '*')}/pause"
 
 
 def agent_config(fleet: str, agent_id: int) -> str:

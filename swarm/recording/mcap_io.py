@@ -47,6 +47,7 @@ from swarm.messages import (
     ControlReport,
     DesignRecord,
     FleetCommand,
+    PauseWish,
     TruthFrame,
     decode,
     encode,
@@ -98,6 +99,7 @@ _AGENT_TYPES: dict[str, type] = {
     keys.agent_control(_F, _ID).removeprefix(_AGENT_PREFIX): ControlReport,
     keys.agent_status(_F, _ID).removeprefix(_AGENT_PREFIX): AgentStatus,
     keys.agent_ack(_F, _ID).removeprefix(_AGENT_PREFIX): CommandAck,
+    keys.agent_pause(_F, _ID).removeprefix(_AGENT_PREFIX): PauseWish,
     keys.agent_config_active(_F, _ID).removeprefix(_AGENT_PREFIX): AgentConfig,
 }
 _FLEET_TYPES: dict[str, type] = {

@@ -367,6 +367,8 @@ def verify(
             continue
         implied = report.stamp_ns - report.t_s * 1e9
         t0 = min(candidates, key=lambda c: abs(c - implied))
+        if report.mission_t0_ns is not None:
+            t0 = report.mission_t0_ns  # t0 plus the fleet pauses before this tick
         lost = [
             ref
             for ref in [report.own_state, *report.neighbours]

@@ -1,0 +1,138 @@
+"""The fleet-wide pause's pure part (swarm.formation.pause): several FleetClocks exchanging
+their messages as the agents do, with chosen delays and losses."""
+
+from __future__ import annotations
+
+from swarm.formation.pause import FleetClock, snap_up
+from swarm.messages import PauseWish, decode, encode
+
+T0 = 1_000_000_000_000
+P = 20_000_000  # 50 Hz
+MARGIN = 5 * P
+
+
+def _fleet(n: int = 4) -> dict[int, FleetClock]:
+    return {i: FleetClock(i, T0, P, MARGIN) for i in range(1, n + 1)}
+
+
+def _tick(clocks, k, causes, *, deliver=lambda src, dst, k: True, inbox=None):
+    """One tick k for every clock: each decides on the messages of the previous ticks it was
+    delivered, then publishes; returns {id: view}."""
+    now = T0 + k * P
+    views = {}
+    for i, c in clocks.items():
+        for msg in inbox.pop(i, []) if inbox is not None else []:
+            c.observe(msg)
+        views[i] = c.step(now, causes.get(i, ""))
+    for i, c in clocks.items():
+        msg = decode(encode(c.message(now, k)), PauseWish)  # over the wire
+        for j in clocks:
+            if j != i and deliver(i, j, k):
+                inbox.setdefault(j, []).append(msg)
+    return views
+
+
+def test_snap_up_is_on_the_grid():
+    assert snap_up(T0, T0, P) == T0
+    assert snap_up(T0 + 1, T0, P) == T0 + P
+    assert snap_up(T0 + 3 * P, T0, P) == T0 + 3 * P
+
+
+def test_one_stale_neighbour_pauses_every_clock_and_all_resume_together_where_they_stopped():
+    clocks, inbox = _fleet(), {}
+    seen = []
+    for k in range(0, 200):
+        causes = {2: "neighbours [3] stale or lost"} if 50 <= k < 100 else {}
+        seen.append(_tick(clocks, k, causes, inbox=inbox))
+    # Agent 2 holds at once, every other one tick later (one message), all at mission tick 50.
+    assert seen[50][2].paused and not seen[50][1].paused
+    assert all(v.paused and v.mission_ns == 50 * P for v in seen[51].values())
+    # Standing clock during the pause; agent 2 clears at tick 100: resume at 100 + 5 ticks.
+    for k in range(51, 105):
+        assert all(v.paused and v.mission_ns == 50 * P for v in seen[k].values()), k
+    assert all(v.resume_at_ns == T0 + 105 * P for v in seen[101].values())
+    for k in range(105, 200):
+        assert all(not v.paused and v.mission_ns == (50 + k - 105) * P for v in seen[k].values()), k
+    assert all(c.anchor_ns == T0 + 105 * P and c.anchor_mission_ns == 50 * P for c in clocks.values())
+
+
+def test_a_late_listener_goes_back_to_the_earliest_onset_and_resumes_on_the_same_clock():
+    clocks, inbox = _fleet(), {}
+    def late(src, dst, k):
+        return not (dst == 4 and 50 <= k < 60)  # agent 4 hears nothing for 10 ticks
+    seen = [_tick(clocks, k, {1: "ground hold"} if 50 <= k < 80 else {}, deliver=late, inbox=inbox)
+            for k in range(0, 150)]
+    assert not seen[55][4].paused and seen[61][4].paused and seen[61][4].mission_ns == 50 * P
+    assert len({(c.anchor_mission_ns, c.anchor_ns) for c in clocks.values()}) == 1
+    assert {v.mission_ns for v in seen[-1].values()} == {seen[-1][1].mission_ns}
+
+
+def test_a_clear_heard_late_still_resumes_on_the_common_clock():
+    clocks, inbox = _fleet(), {}
+    def lost(src, dst, k):
+        return not (dst == 3 and 100 <= k < 120)  # 3 hears no clear for 20 ticks
+    seen = [_tick(clocks, k, {1: "ground hold", 2: "ground hold"} if 50 <= k < 100 else {},
+                  deliver=lost, inbox=inbox) for k in range(0, 200)]
+    assert seen[110][3].paused and not seen[110][1].paused  # 3 held longer ...
+    assert seen[150][3].mission_ns == seen[150][1].mission_ns  # ... on the same clock
+
+
+def test_the_earliest_of_several_wishes_sets_the_frozen_mission_time():
+    clocks, inbox = _fleet(), {}
+    def causes(k):
+        return {**({3: "neighbours [4] stale or lost"} if 40 <= k < 70 else {}),
+                            **({1: "neighbours [2] stale or lost"} if 42 <= k < 90 else {})}
+    seen = [_tick(clocks, k, causes(k), inbox=inbox) for k in range(0, 160)]
+    assert all(v.mission_ns == 40 * P for v in seen[60].values())
+    assert all(not v.paused and v.mission_ns == 40 * P + (150 - 95) * P for v in seen[150].values())
+
+
+def test_a_dead_wisher_is_forgotten_and_the_fleet_resumes_once_after_the_fallback():
+    clocks, inbox = _fleet(), {}
+    for k in range(0, 60):
+        _tick(clocks, k, {2: "neighbours [3] stale or lost"} if k >= 50 else {}, inbox=inbox)
+    del clocks[2]  # agent 2 dies while wishing; nobody else wishes
+    for c in clocks.values():
+        c.forget(2)
+    inbox = {j: [m for m in msgs if m.agent_id != 2] for j, msgs in inbox.items()}
+    seen = [_tick(clocks, k, {}, inbox=inbox) for k in range(60, 100)]
+    assert all(v.paused for v in seen[0].values())
+    assert all(not v.paused for v in seen[-1].values())
+    assert len({(c.anchor_mission_ns, c.anchor_ns) for c in clocks.values()}) == 1
+
+
+def test_the_neighbours_of_a_dead_agent_keep_the_fleet_paused_until_it_is_back():
+    clocks, inbox = _fleet(), {}
+    for k in range(0, 300):
+        causes = {1: "neighbours [2] stale or lost", 3: "neighbours [2] stale or lost"} if 50 <= k < 250 else {}
+        views = _tick(clocks, k, causes, inbox=inbox)
+        if 52 <= k < 250:
+            assert all(v.paused for v in views.values())
+    assert all(not v.paused for v in views.values())
+
+
+def test_a_rejoining_clock_takes_the_fleet_clock_from_any_message():
+    clocks, inbox = _fleet(3), {}
+    for k in range(0, 200):
+        _tick(clocks, k, {1: "ground hold"} if 20 <= k < 70 else {}, inbox=inbox)
+    fresh = FleetClock(4, T0, P, MARGIN)
+    assert not fresh.heard
+    fresh.observe(clocks[1].message(T0 + 199 * P, 1))
+    assert fresh.heard
+    assert fresh.step(T0 + 200 * P, "").mission_ns == clocks[1].step(T0 + 200 * P, "").mission_ns
+
+
+def test_messages_of_another_mission_and_own_messages_are_ignored():
+    c = FleetClock(1, T0, P, MARGIN)
+    other = FleetClock(2, T0 + P, P, MARGIN)
+    other.step(T0 + 10 * P, "ground hold")
+    assert not c.observe(other.message(T0 + 10 * P, 1))
+    assert not c.observe(c.message(T0, 1))
+    assert not c.step(T0 + 11 * P, "").paused
+
+
+def test_step_is_idempotent_for_the_same_instant():
+    c = FleetClock(1, T0, P, MARGIN)
+    a = c.step(T0 + 10 * P, "ground hold")
+    b = c.step(T0 + 10 * P, "ground hold")
+    assert a == b and a.paused and a.mission_ns == 10 * P
