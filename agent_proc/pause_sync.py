@@ -32,14 +32,15 @@ from swarm.net import keys, transport
 if TYPE_CHECKING:
     from agent_proc.agent import Agent
 
-__all__ = ["PauseSync", "PAUSE_BEAT_S", "RESUME_MARGIN_S", "RESUME_MARGIN_TICKS", "JOIN_WAIT_S"]
+__all__ = ["PauseSync", "PAUSE_BEAT_S", "RESUME_MARGIN_S", "RESUME_MARGIN_TICKS", "JOIN_WAIT_S", "PAUSE_WAIT_S"]
 
 _log = logging.getLogger("agent")
 
 PAUSE_BEAT_S = 0.5  # a running agent's PauseWish at least this often (a rejoiner's clock)
 RESUME_MARGIN_TICKS = 5  # resume this many control periods after the last clear ...
 RESUME_MARGIN_S = 0.25  # ... and (real time) at least this long: the transport's latency
-JOIN_WAIT_S = 1.0  # a process that joins a running mission holds this long for the fleet's clock
+JOIN_WAIT_S = 1.0
+PAUSE_WAIT_S = 1.0  # lockstep: wall seconds to wait for a paused agent's message of the last tick  # a process that joins a running mission holds this long for the fleet's clock
 
 
 class PauseSync:
@@ -85,10 +86,8 @@ class PauseSync:
         else:
             use, self._pause_pending = pending, []
         for msg in use:
-            key_id = msg.agent_id
             clock.observe(msg)
-            if key_id in self._pause_late:
-                self._pause_late.discard(key_id)
+            self._pause_late.discard(msg.agent_id)
         alive = self.liveliness.alive()
         for other in list(clock.others):
             if str(other) not in alive:
@@ -98,7 +97,7 @@ class PauseSync:
         """Lockstep, paused: wait until every live agent that publishes every tick (it is paused
         too) has sent the message of the previous tick."""
         period = self.period_ns()
-        deadline = time.monotonic() + self.opts.lockstep_timeout_s
+        deadline = time.monotonic() + min(self.opts.lockstep_timeout_s, PAUSE_WAIT_S)
         while not self.stop.is_set():
             self._pause_pending.extend(msg for _key, msg in self.pause_in.drain())
             newest: dict[int, PauseWish] = {}

@@ -27,6 +27,7 @@ import numpy as np
 
 from swarm.formation import scaling
 from swarm.messages import DesignRecord
+from swarm.recording.pause_report import mission_time, pause_episodes, pause_lines
 from swarm.recording.phase_report import desired_for_pairs, mission_of, phase_lines, phase_section
 from swarm.recording.rundata import RunData, load_run
 from swarm.recording.safety_report import safety_lines, safety_section
@@ -72,6 +73,7 @@ class Geometry:
     scale: np.ndarray  # (K,) 1 + s(t)
     d_star: np.ndarray  # (E,)
     steady: np.ndarray  # (K,) bool, the last half
+    mission_t: np.ndarray | None = None  # (K,) the fleet's mission time (standing in pauses)
 
 
 def edge_geometry(run: RunData) -> Geometry | None:
@@ -89,12 +91,13 @@ def edge_geometry(run: RunData) -> Geometry | None:
     heads = np.array([index[e.head] for e in design.edges])
     d_star = np.array([e.distance for e in design.edges], dtype=float)
     t = run.truth_t
+    mt = mission_time(t, pause_episodes(run.pause_wishes, run.t0_ns))  # d(t) stands in a pause
     z = run.truth_pos[:, tails, :] - run.truth_pos[:, heads, :]
     lengths = np.linalg.norm(z, axis=2)
-    scale = np.asarray(scaling.scale_of_t(design.scaling, t), dtype=float).reshape(t.shape)
+    scale = np.asarray(scaling.scale_of_t(design.scaling, mt), dtype=float).reshape(t.shape)
     desired = scale[:, None] * d_star[None, :]
     if (mission := mission_of(design, run.warnings)) is not None:  # phases: the shape of each instant
-        desired = desired_for_pairs(mission, mission.edges[:, 0], mission.edges[:, 1], t)
+        desired = desired_for_pairs(mission, mission.edges[:, 0], mission.edges[:, 1], mt)
         scale = np.sum(desired * d_star, axis=1) / float(np.sum(d_star**2))
     half = t[0] + (t[-1] - t[0]) / 2.0
     return Geometry(
@@ -106,6 +109,7 @@ def edge_geometry(run: RunData) -> Geometry | None:
         scale=scale,
         d_star=d_star,
         steady=t >= half,
+        mission_t=mt,
     )
 
 
@@ -250,7 +254,8 @@ def _formation(run: RunData, geo: Geometry, settle_tol_m: float | None) -> dict[
     mid_scale = (geo.scale[1:] + geo.scale[:-1]) / 2.0
     if span > 0:
         factor = 1.0 if design.scale_compensated_rotation else 1.0 / mid_scale[step_in]
-        expected = float(np.sum(w_nominal * factor * dt[step_in]) / span)
+        dm = np.diff(geo.mission_t) if geo.mission_t is not None else dt  # no rotation in a pause
+        expected = float(np.sum(w_nominal * factor * dm[step_in]) / span)
     else:
         expected = None
 
@@ -462,6 +467,7 @@ def build_report(
             "truth_frames": int(run.truth_t.size),
             "formation": formation,
             "phases": phase_section(run, mission) if mission is not None else None,
+            "pauses": pause_episodes(run.pause_wishes, run.t0_ns),
             "safety": safety_section(run),
             "loop": _loop(run),
             "messages": messages,
@@ -558,7 +564,7 @@ def format_report(rep: dict[str, Any]) -> str:
         ]
     if rep.get("phases"):
         lines += phase_lines(rep["phases"])
-    lines += safety_lines(rep.get("safety"))
+    lines += safety_lines(rep.get("safety")) + pause_lines(rep.get("pauses"))
     loop = rep["loop"]
     if loop["agents_reporting"]:
         lat, age = loop["latency_ms"], loop["data_age_ms"]

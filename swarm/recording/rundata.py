@@ -33,6 +33,7 @@ from swarm.messages import (
     ControlReport,
     DesignRecord,
     FleetCommand,
+    PauseWish,
     TruthFrame,
     decode,
 )
@@ -136,6 +137,7 @@ class RunData:
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     read_state: ReadState = field(default_factory=ReadState)
     warnings: list[str] = field(default_factory=list)
+    pause_wishes: list[PauseWish] = field(default_factory=list)  # the fleet pause (pause_report)
 
 
 def _design_from_metadata(meta: dict[str, dict[str, str]]) -> DesignRecord | None:
@@ -194,6 +196,8 @@ def load_run(path: str | Path) -> RunData:
                     end = cmd.at_ns if cmd.at_ns is not None else cmd.issued_ns  # scheduled: at_ns
                     if run.end_ns is None and end > run.t0_ns:
                         run.end_ns = end
+            elif kind is PauseWish:
+                run.pause_wishes.append(decode(rec.data, PauseWish))
             elif kind is AgentStatus:
                 status = decode(rec.data, AgentStatus)
                 if run.t0_ns is None and status.mission_t0_ns is not None:

@@ -1,0 +1,89 @@
+"""The fleet-wide pauses of a run (report.json "pauses") and the mission clock they leave.
+
+From the recorded PauseWish messages (swarm/<fleet>/agent/<id>/pause, swarm.formation.pause):
+- each agent's wishes: (agent, since, clear, cause), one per onset;
+- the resumes: the distinct anchors (frozen mission time, resume instant) the agents published.
+A pause is the span from the earliest onset after the previous resume to the next resume
+(open if the run ended paused); its cause and agent are those of that earliest wish, and it
+names every agent that wished in it. Times are seconds since the mission's t0, like the truth's t.
+
+mission_time() turns the truth's t (wall or sim seconds since t0) into the fleet's mission time
+(standing through each pause), the time the desired shape d(t) and the motion are judged on.
+Nothing is excluded from the steady state: the pauses are given, not cut out.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from swarm.messages import PauseWish
+
+__all__ = ["pause_episodes", "mission_time", "pause_lines"]
+
+
+def pause_episodes(wishes: list[PauseWish], t0_ns: int | None) -> list[dict[str, Any]]:
+    """report.json's "pauses": [{start_s, end_s, duration_s, mission_s, cause, agent, agents}]."""
+    if t0_ns is None:
+        return []
+    onsets: dict[tuple[int, int], PauseWish] = {}
+    anchors: dict[int, int] = {}
+    for w in wishes:
+        if w.t0_ns != t0_ns:
+            continue
+        if w.since_ns and (w.wishing or w.clear_ns is not None):
+            onsets.setdefault((w.agent_id, w.since_ns), w)
+        if w.anchor_ns > t0_ns:
+            anchors.setdefault(w.anchor_ns, w.anchor_mission_ns)
+    ordered = sorted(onsets.values(), key=lambda w: (w.since_ns, w.agent_id))
+    out: list[dict[str, Any]] = []
+    previous = t0_ns
+    for resume in [*sorted(anchors), None]:
+        inside = [w for w in ordered if w.since_ns > previous and (resume is None or w.since_ns < resume)]
+        if not inside:
+            if resume is not None:
+                previous = resume
+            continue
+        first = inside[0]
+        frozen = anchors[resume] if resume is not None else min(w.mission_ns for w in inside)
+        out.append({
+            "start_s": (first.since_ns - t0_ns) / 1e9,
+            "end_s": (resume - t0_ns) / 1e9 if resume is not None else None,
+            "duration_s": (resume - first.since_ns) / 1e9 if resume is not None else None,
+            "mission_s": frozen / 1e9,
+            "cause": first.cause,
+            "agent": first.agent_id,
+            "agents": sorted({w.agent_id for w in inside}),
+        })
+        if resume is not None:
+            previous = resume
+    return out
+
+
+def mission_time(t_s: np.ndarray, pauses: list[dict[str, Any]]) -> np.ndarray:
+    """The fleet's mission time at the truth's times t_s (seconds since t0)."""
+    t = np.asarray(t_s, dtype=float)
+    m = t.copy()
+    for p in pauses:
+        start, end, frozen = p["start_s"], p["end_s"], p["mission_s"]
+        end = np.inf if end is None else end
+        during = (t >= start) & (t < end)
+        m[during] = frozen
+        if np.isfinite(end):
+            after = t >= end
+            m[after] = frozen + (t[after] - end)
+    return m
+
+
+def pause_lines(pauses: list[dict[str, Any]] | None) -> list[str]:
+    if not pauses:
+        return []
+    lines = [f"fleet pauses: {len(pauses)}"]
+    for p in pauses:
+        end = f"{p['end_s']:.3f} s ({p['duration_s']:.3f} s)" if p["end_s"] is not None else "the end"
+        lines.append(
+            f"  {p['start_s']:.3f} s -> {end}, mission clock at {p['mission_s']:.3f} s:"
+            f" agent {p['agent']}: {p['cause']} (agents {p['agents']})"
+        )
+    return lines

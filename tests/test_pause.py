@@ -1,0 +1,337 @@
+"""The fleet-wide pause (issue 16, first bullet) on real processes: real Zenoh, real MAVLink.
+
+- Lockstep, a ground hold scheduled mid-mission (tests/pause_tool.py): every agent holds on the
+  same tick, the mission clock stands (t_s, d(t) and the rotation), everyone resumes on the
+  same tick where they stopped; the shape stays within 0.3 m of the best-fitting scale of the
+  desired shape during the pause and the steady state after it is < 0.05 m (raw maximum); the
+  report lists the pause; replay --verify recomputes every command.
+- Lockstep, agent 2 frozen (SIGSTOP) and continued (SIGCONT) on sim time: every agent holds
+  within one control period of the first (sim time), all on the same mission clock, and the
+  fleet resumes and reconverges.
+- Real time, the agent that triggered a pause dies: the fleet keeps holding for it (its
+  neighbours do), and resumes once it is restarted: never wedged. Only what load cannot break.
+
+Multi-process runs: slow, run them under the shared lock.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from support import PY, REPO, Procs, RunResult, free_port_base, new_fleet, wait_for
+
+from swarm.formation import scaling
+from swarm.messages import ControlReport, FleetCommand, PauseWish, TruthFrame, decode
+from swarm.recording.mcap_io import iter_messages
+from swarm.recording.rundata import load_design
+
+pytestmark = pytest.mark.slow
+
+SCENARIO = REPO / "scenarios" / "paper_square.toml"
+NS = 1_000_000_000
+PERIOD_NS = 20_000_000
+HOLD_AT_S, RESUME_AT_S = 6.0, 7.0
+LEAD_S = 0.01  # the paper square's hold lead at 50 Hz (half a period)
+
+
+def _read(mcap: Path):
+    t0 = None
+    controls: dict[int, list[ControlReport]] = {}
+    truth: list[TruthFrame] = []
+    wishes: list[PauseWish] = []
+    for topic, _log, _pub, data in iter_messages(mcap):
+        if topic.endswith("/control"):
+            r = decode(data, ControlReport)
+            controls.setdefault(r.agent_id, []).append(r)
+        elif topic.endswith("/plant/truth"):
+            truth.append(decode(data, TruthFrame))
+        elif topic.endswith("/pause"):
+            wishes.append(decode(data, PauseWish))
+        elif topic.endswith("/cmd"):
+            c = decode(data, FleetCommand)
+            if c.kind == "start" and t0 is None:
+                t0 = c.t0_ns
+    for reports in controls.values():
+        reports.sort(key=lambda r: r.stamp_ns)
+    truth.sort(key=lambda f: f.stamp_ns)
+    assert t0 is not None
+    return t0, controls, truth, wishes
+
+
+def _shape_error_m(frame: TruthFrame, edges: list[tuple[int, int, float]]) -> float:
+    """Max edge error against the best-fitting scale of the desired shape."""
+    pos = {v.id: np.asarray(v.position, dtype=float) for v in frame.vehicles}
+    lengths = np.array([np.linalg.norm(pos[a] - pos[b]) for a, b, _ in edges])
+    d = np.array([d for _a, _b, d in edges])
+    scale = float(lengths @ d / (d @ d))
+    return float(np.max(np.abs(lengths - scale * d)))
+
+
+def _design_edges(mcap: Path) -> list[tuple[int, int, float]]:
+    design = load_design(mcap)
+    assert design is not None
+    return [(e.tail, e.head, e.distance) for e in design.edges]
+
+
+def _angle(frame: TruthFrame, a: int = 1, b: int = 2) -> float:
+    pos = {v.id: v.position for v in frame.vehicles}
+    return math.atan2(pos[a][1] - pos[b][1], pos[a][0] - pos[b][0])
+
+
+def _pause_window(controls: dict[int, list[ControlReport]], after_ns: int) -> tuple[dict[int, int], dict[int, int]]:
+    """Per agent: the first fleet-pause/held tick after after_ns, and the first flying tick after it."""
+    first, resumed = {}, {}
+    for aid, reports in controls.items():
+        held = next(r for r in reports if r.stamp_ns >= after_ns and r.holding)
+        first[aid] = held.stamp_ns
+        resumed[aid] = next(r.stamp_ns for r in reports if r.stamp_ns > held.stamp_ns and not r.holding)
+    return first, resumed
+
+
+# --- lockstep: a scheduled ground hold --------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def held_run(tmp_path_factory) -> RunResult:
+    out = tmp_path_factory.mktemp("pause") / "hold"
+    fleet = new_fleet("ph")
+    base = free_port_base(8)
+    tool = subprocess.Popen(
+        [PY, str(REPO / "tests" / "pause_tool.py"), "--fleet", fleet, "--hold-at", str(HOLD_AT_S),
+         "--resume-at", str(RESUME_AT_S)],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    try:
+        time.sleep(1.5)  # its subscription up before the start command
+        proc = subprocess.run(
+            [PY, "-m", "swarm", "run", str(SCENARIO), "--lockstep", "--out", str(out), "--duration", "16",
+             "--fleet", fleet, "--agent-port-base", str(base), "--plant-port-base", str(base + 4)],
+            cwd=REPO, capture_output=True, text=True, timeout=600,
+        )
+        tool_out = tool.communicate(timeout=60)[0]
+    finally:
+        if tool.poll() is None:
+            tool.kill()
+            tool.wait()
+    assert "PAUSE_TOOL_DONE" in tool_out, tool_out
+    assert "hold acked by [1, 2, 3, 4]" in tool_out and "resume acked by [1, 2, 3, 4]" in tool_out, tool_out
+    run = RunResult(out, proc.returncode, proc.stdout, proc.stderr, fleet)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    return run
+
+
+def test_a_ground_hold_pauses_every_agent_and_the_mission_clock(held_run):
+    t0, controls, truth, _wishes = _read(held_run.mcap)
+    design = load_design(held_run.mcap)
+    d_star = {e.id: e.distance for e in design.edges}
+    first, resumed = _pause_window(controls, t0 + int(HOLD_AT_S * NS))
+    # Scheduled on the grid: every agent holds on the same tick, and resumes on the same tick.
+    assert max(first.values()) - min(first.values()) <= PERIOD_NS, first
+    assert len(set(resumed.values())) == 1, resumed
+    hold_ns, resume_ns = min(first.values()), resumed[1]
+    assert hold_ns - (t0 + int(HOLD_AT_S * NS)) <= 2 * PERIOD_NS
+    # Resume: the last clear (the resume command's tick) + 5 periods.
+    assert 0 < resume_ns - (t0 + int(RESUME_AT_S * NS)) <= 8 * PERIOD_NS, (resume_ns - t0) / NS
+    frozen = {r.t_s for rs in controls.values() for r in rs if hold_ns <= r.stamp_ns < resume_ns}
+    assert len(frozen) == 1, sorted(frozen)[:5]  # the clock stands, the same for all
+    (frozen_s,) = frozen
+    assert abs(frozen_s - (hold_ns - t0) / NS) < 1e-9
+    for aid, reports in controls.items():
+        during = [r for r in reports if hold_ns <= r.stamp_ns < resume_ns]
+        assert all(r.holding for r in during), aid
+        assert all(r.hold_reason.startswith(("commanded hold", "fleet pause")) for r in during), aid
+        after = [r for r in reports if r.stamp_ns >= resume_ns]
+        for r in after:  # the mission clock goes on from where it stood
+            assert abs(r.t_s - (frozen_s + (r.stamp_ns - resume_ns) / NS)) < 1e-6, (aid, r.t_s)
+            assert r.mission_t0_ns == t0 + (resume_ns - hold_ns)
+        # d(t) = (1 + s(t)) d* on the mission clock (at the law's instant, half a period on):
+        # it resumes where it stopped, not where the second of hold would have taken it.
+        before = [r for r in reports if r.stamp_ns < hold_ns and r.edges][-1]
+        for r in (before, after[0], after[len(after) // 2]):
+            for e in r.edges:
+                expected = float(scaling.scale_of_t(design.scaling, r.t_s + LEAD_S)) * d_star[e.edge]
+                assert abs(e.desired_m - expected) < 1e-6, (aid, r.t_s, e.desired_m, expected)
+
+    edges = _design_edges(held_run.mcap)
+    in_pause = [f for f in truth if hold_ns <= f.stamp_ns <= resume_ns + NS]
+    worst = max(_shape_error_m(f, edges) for f in in_pause)
+    print(f"shape error (best-fit scale) during the pause: {worst:.4f} m")
+    assert worst < 0.3
+    # The rotation stands: once the vehicles have stopped (0.5 s), the formation does not turn.
+    still = [f for f in truth if hold_ns + NS // 2 <= f.stamp_ns <= resume_ns]
+    turned = abs(_angle(still[-1]) - _angle(still[0]))
+    print(f"formation turned {turned:.5f} rad while paused")
+    assert turned < 0.01
+
+
+def test_the_report_lists_the_pause_and_judges_the_steady_state_on_the_mission_clock(held_run):
+    rep = json.loads((held_run.out / "report.json").read_text())
+    pauses = rep["pauses"]
+    assert len(pauses) == 1, pauses
+    (p,) = pauses
+    assert p["cause"] == "ground hold" and p["agents"] == [1, 2, 3, 4]
+    assert abs(p["start_s"] - HOLD_AT_S) <= 0.05 and 0 < p["end_s"] - RESUME_AT_S <= 0.2, p
+    assert abs(p["mission_s"] - p["start_s"]) < 1e-9
+    form = rep["formation"]
+    print(f"steady state max |e| after the pause: {form['steady_state_max_abs_error_m']:.5f} m")
+    assert form["steady_state_from_s"] > p["end_s"]
+    assert form["steady_state_max_abs_error_m"] < 0.05  # raw maximum, nothing excluded
+    w = form["angular_velocity_rad_s"]
+    assert abs(w["measured"] - w["expected_mean"]) < 0.02 * abs(w["expected_mean"]), w
+
+
+def test_replay_verifies_every_command_across_the_pause(held_run):
+    proc = subprocess.run(
+        [PY, "-m", "swarm", "replay", str(held_run.mcap), "--verify"],
+        cwd=REPO, capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert "verify: PASS" in proc.stdout + proc.stderr
+
+
+# --- lockstep: agent 2 frozen ------------------------------------------------------------------
+
+
+def _sim_s(procs: Procs) -> float:
+    found = re.findall(r'"sim_s": ([0-9.]+)', procs.log("plant"))
+    return float(found[-1]) if found else 0.0
+
+
+def _lockstep_fleet(procs: Procs, root: Path, duration_s: float) -> str:
+    fleet = new_fleet("pls")
+    base = free_port_base(8)
+    ports = ["--agent-port-base", str(base), "--plant-port-base", str(base + 4)]
+    procs.start("plant", [
+        PY, "-m", "sitl_plant", "--scenario", str(SCENARIO), "--fleet", fleet, "--gcs-port", "0",
+        "--lockstep", "--speed", "1", "--lockstep-timeout", "30", "--status-interval-s", "0.2", *ports,
+    ])
+    wait_for(lambda: "PLANT_READY" in procs.log("plant"), 30, "the plant")
+    procs.start("recorder", [PY, "-m", "swarm", "record", "--lockstep", "--fleet", fleet,
+                             "--out", str(root / "run.mcap"), "--scenario", str(SCENARIO)])
+    time.sleep(1.0)
+    for i in range(1, 5):
+        procs.start(f"agent{i}", [PY, "-m", "agent_proc", "--fleet", fleet, "--id", str(i), "--lockstep", *ports])
+    procs.start("ground", [PY, "-m", "ground_station", "run", str(SCENARIO), "--fleet", fleet, "--lockstep",
+                           "--duration", str(duration_s)])
+    wait_for(lambda: all("running" in procs.log(f"agent{i}") for i in range(1, 5)), 120, "4 agents running")
+    return fleet
+
+
+def test_a_frozen_agent_pauses_the_whole_fleet_on_one_clock_in_lockstep(tmp_path):
+    with Procs(tmp_path) as procs:
+        _lockstep_fleet(procs, tmp_path, duration_s=24.0)
+        start_sim = _sim_s(procs)
+        wait_for(lambda: _sim_s(procs) >= start_sim + 4.0, 60, "4 s of mission")
+        procs["agent2"].signal(signal.SIGSTOP)
+        try:
+            wait_for(lambda: "vehicle 2 left the lockstep barrier" in procs.log("plant"), 20,
+                     "the plant to see agent 2 gone")
+            left = _sim_s(procs)
+            wait_for(lambda: _sim_s(procs) >= left + 1.0, 30, "1 s of sim time without agent 2")
+        finally:
+            procs["agent2"].signal(signal.SIGCONT)
+        wait_for(lambda: procs["ground"].poll() is not None, 240,
+                 "the ground station to end the mission")
+        procs["recorder"].signal(signal.SIGINT)
+        wait_for(lambda: procs["recorder"].poll() is not None, 30, "the recorder to close")
+        logs = {i: procs.log(f"agent{i}") for i in range(1, 5)}
+    t0, controls, truth, wishes = _read(tmp_path / "run.mcap")
+    # Every agent held for the fleet pause, within one period of the first (sim time).
+    stop_ns = None
+    for r in sorted((r for rs in controls.values() for r in rs), key=lambda r: r.stamp_ns):
+        if r.holding and r.stamp_ns > t0 + 2 * NS:
+            stop_ns = r.stamp_ns
+            break
+    assert stop_ns is not None
+    first = {}
+    for aid in (1, 3, 4):
+        first[aid] = next(r.stamp_ns for r in controls[aid] if r.stamp_ns >= stop_ns and r.holding)
+    print("first holds (ms after the first):", {a: (ns - stop_ns) / 1e6 for a, ns in first.items()})
+    assert max(first.values()) - stop_ns <= PERIOD_NS + PERIOD_NS  # one period + (sim) latency
+    # The mission clock: the same frozen time for everyone, the same resume, the same clock after.
+    resume = {}
+    for aid, reports in controls.items():
+        after = [r for r in reports if r.stamp_ns > stop_ns]
+        back = next((r for r in after if not r.holding), None)
+        assert back is not None, f"agent {aid} never resumed: {logs[aid][-1500:]}"
+        resume[aid] = back
+    assert len({r.mission_t0_ns for r in resume.values()}) == 1, {a: r.mission_t0_ns for a, r in resume.items()}
+    frozen_s = {r.t_s for aid in (1, 3, 4) for r in controls[aid] if stop_ns < r.stamp_ns < resume[aid].stamp_ns}
+    assert len(frozen_s) == 1, sorted(frozen_s)[:5]
+    print(f"paused at mission t = {frozen_s.pop():.3f} s for {(resume[1].stamp_ns - stop_ns) / NS:.2f} s (sim)")
+    edges = _design_edges(tmp_path / "run.mcap")
+    resume_ns = max(r.stamp_ns for r in resume.values())
+    during = [f for f in truth if stop_ns <= f.stamp_ns <= resume_ns + 4 * NS]
+    worst = max(_shape_error_m(f, edges) for f in during)
+    print(f"shape error (best-fit scale) from the pause to 4 s after it: {worst:.4f} m")
+    assert worst < 0.3
+    late = [f for f in truth if f.stamp_ns >= resume_ns + 5 * NS and f.t is not None]
+    assert late, "no mission left after the resume"
+    rep = json.loads(subprocess.run(
+        [PY, "-m", "swarm", "report", str(tmp_path / "run.mcap"), "--json"],
+        cwd=REPO, capture_output=True, text=True, timeout=300,
+    ).stdout)
+    print("pauses:", rep["pauses"])
+    assert rep["pauses"] and any("2" in p["cause"] for p in rep["pauses"])
+    # Steady state after the resume on the fleet's mission clock (raw maximum).
+    assert rep["formation"]["steady_state_from_s"] > (resume_ns - t0) / NS
+    print(f"steady state max |e|: {rep['formation']['steady_state_max_abs_error_m']:.5f} m")
+    assert rep["formation"]["steady_state_max_abs_error_m"] < 0.05
+    assert all(w.t0_ns == t0 for w in wishes)
+
+
+# --- real time: the agent that triggered the pause dies --------------------------------------
+
+
+def _realtime_fleet(procs: Procs, duration_s: float) -> tuple[str, list[str]]:
+    fleet = new_fleet("prt")
+    base = free_port_base(8)
+    ports = ["--agent-port-base", str(base), "--plant-port-base", str(base + 4)]
+    procs.start("plant", [PY, "-m", "sitl_plant", "--scenario", str(SCENARIO), "--fleet", fleet,
+                          "--gcs-port", "0", *ports])
+    wait_for(lambda: "PLANT_READY" in procs.log("plant"), 30, "the plant")
+    for i in range(1, 5):
+        procs.start(f"agent{i}", [PY, "-m", "agent_proc", "--fleet", fleet, "--id", str(i), *ports])
+    procs.start("ground", [PY, "-m", "ground_station", "run", str(SCENARIO), "--fleet", fleet,
+                           "--duration", str(duration_s)])
+    wait_for(lambda: all("running" in procs.log(f"agent{i}") for i in range(1, 5)), 120, "4 agents running")
+    return fleet, ports
+
+
+def _ground(fleet: str, kind: str) -> None:
+    proc = subprocess.run([PY, "-m", "ground_station", kind, "--fleet", fleet], cwd=REPO,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode in (0, 5, 6), proc.stdout[-1500:] + proc.stderr[-1500:]
+
+
+def test_the_pause_survives_the_agent_that_triggered_it_dying(tmp_path):
+    """Agent 1 wishes the pause (a ground hold), dies while the fleet holds, and the ground
+    resumes: its wish is forgotten with its liveliness, but its neighbours now hold for it
+    (lost), so the fleet stays paused; restarted, it takes the fleet's clock and everyone flies."""
+    with Procs(tmp_path) as procs:
+        fleet, ports = _realtime_fleet(procs, duration_s=120.0)
+        time.sleep(3.0)
+        _ground(fleet, "hold")
+        wait_for(lambda: all("fleet pause" in procs.log(f"agent{i}") for i in (2, 3, 4)), 30,
+                 "the fleet to pause")
+        procs["agent1"].signal(signal.SIGKILL)
+        wait_for(lambda: procs["agent1"].poll() is not None, 10, "agent 1 to die")
+        time.sleep(2.0)
+        _ground(fleet, "resume")
+        mark = {i: len(procs.log(f"agent{i}")) for i in (2, 3, 4)}
+        time.sleep(4.0)
+        # Still paused: the neighbours of the dead agent hold for it (none "fleet resumed").
+        for i in (2, 3, 4):
+            assert "fleet resumed" not in procs.log(f"agent{i}")[mark[i]:], procs.log(f"agent{i}")[-1500:]
+        procs.start("agent1b", [PY, "-m", "agent_proc", "--fleet", fleet, "--id", "1", *ports])
+        wait_for(lambda: all("fleet resumed" in procs.log(f"agent{i}")[mark[i]:] for i in (2, 3, 4)), 90,
+                 "the fleet to resume once agent 1 is back")
+        wait_for(lambda: "running" in procs.log("agent1b"), 90, "the restarted agent 1 to run")
