@@ -23,7 +23,7 @@ import signal
 import threading
 import time
 import uuid
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -53,6 +53,7 @@ __all__ = [
     "FormationMetrics",
     "formation_metrics",
     "max_edge_errors",
+    "fleet_mission_clock",
     "stall_intervals",
     "plan_configs",
     "design_angular_velocity",
@@ -404,6 +405,7 @@ def formation_metrics(
     error the longest one explains (the raw maximum should stay under 0.05 m plus that).
     """
     stalls = stall_intervals(frames, reports, t0_ns, settle_s=settle_s) if reports is not None else []
+    mission_s = fleet_mission_clock(reports or [], t0_ns)  # d(t) stands in a fleet pause
     stalls = [st for st in stalls if st[1] >= window_s[0] and st[0] <= window_s[1]]
     exclude = [*exclude, *stalls]
     longest = max((g for _a, _b, g in stalls), default=0.0)
@@ -413,7 +415,7 @@ def formation_metrics(
         t = (fr.stamp_ns - t0_ns) / 1e9
         if lo <= t <= hi:
             pos = {v.id: np.asarray(v.position[:dims] if dims == 3 else v.position[:2]) for v in fr.vehicles}
-            rows.append((t, pos))
+            rows.append((t, pos, mission_s(fr.stamp_ns)))
     assert len(rows) > 10, f"only {len(rows)} truth frames in the window {window_s}"
     rows.sort(key=lambda r: r[0])
     t_s = np.array([r[0] for r in rows])
@@ -423,9 +425,9 @@ def formation_metrics(
     centroid = []
     zs = []
     _k, t1, h1, _d1 = edges[0]
-    for t, pos in rows:
+    for _t, pos, t_mission in rows:
         zs.append([pos[tail] - pos[head] for _k, tail, head, _d in edges])
-        s = float(scaling.s_of_t(spec, t))
+        s = float(scaling.s_of_t(spec, t_mission))
         e = [np.linalg.norm(pos[tail] - pos[head]) - (1 + s) * d for _k, tail, head, d in edges]
         errs.append(np.max(np.abs(e)))
         z = pos[t1] - pos[h1]
@@ -458,19 +460,37 @@ def formation_metrics(
     )
 
 
+def fleet_mission_clock(reports: Iterable[ControlReport], t0_ns: int) -> Callable[[int], float]:
+    """stamp (ns) -> the fleet's mission time (s), which stands through each fleet pause: from
+    the latest control report at or before the stamp (its mission_t0_ns, t0 plus the pauses
+    so far); (stamp - t0) before any, or for reports that do not carry it."""
+    pairs = sorted((r.stamp_ns, r.mission_t0_ns) for r in reports if r.mission_t0_ns is not None)
+    stamps = np.array([p[0] for p in pairs], dtype=np.int64)
+    epochs = [p[1] for p in pairs]
+
+    def mission_s(stamp_ns: int) -> float:
+        i = int(np.searchsorted(stamps, stamp_ns, side="right")) - 1
+        return (stamp_ns - (epochs[i] if i >= 0 else t0_ns)) / 1e9
+
+    return mission_s
+
+
 def max_edge_errors(
     frames: list[TruthFrame],
     edges: list[tuple[int, int, int, float]],
     spec: ScalingSpec,
     t0_ns: int,
     dims: int = 2,
+    reports: Iterable[ControlReport] = (),
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(mission time, max over edges of |e_k|) of every truth frame, sorted by time."""
+    """(time since t0, max over edges of |e_k|) of every truth frame, sorted by time; d(t) on the
+    fleet's mission clock when the agents' control reports are given (fleet_mission_clock)."""
+    mission_s = fleet_mission_clock(reports, t0_ns)
     rows = []
     for fr in frames:
         t = (fr.stamp_ns - t0_ns) / 1e9
         pos = {v.id: np.asarray(v.position[:dims]) for v in fr.vehicles}
-        s = float(scaling.s_of_t(spec, t))
+        s = float(scaling.s_of_t(spec, mission_s(fr.stamp_ns)))
         e = [np.linalg.norm(pos[tail] - pos[head]) - (1 + s) * d for _k, tail, head, d in edges]
         rows.append((t, float(np.max(np.abs(e)))))
     rows.sort()

@@ -248,7 +248,7 @@ def turned(tmp_path_factory):
             def reconverged() -> float | None:
                 """Mission time since which max |e| < RECONVERGED_M, once that has held for
                 RECONVERGED_HOLD_S."""
-                t, err = max_edge_errors(h.truth(), edges, spec, t0)
+                t, err = max_edge_errors(h.truth(), edges, spec, t0, reports=h.controls())
                 keep = t >= (notes["running_ns"] - t0) / 1e9
                 t, err = t[keep], err[keep]
                 bad = np.flatnonzero(err >= RECONVERGED_M)

@@ -164,13 +164,15 @@ class Tap:
 
 
 def edge_errors(
-    frames: list[TruthFrame], configs: dict[int, AgentConfig], t0_ns: int
+    frames: list[TruthFrame], configs: dict[int, AgentConfig], t0_ns: int,
+    reports: list[ControlReport] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(stamp ns, max over edges of |e_k|) per truth frame, sorted by time."""
+    """(stamp ns, max over edges of |e_k|) per truth frame, sorted by time; d(t) on the fleet's
+    mission clock (it stands in a fleet pause) when the control reports are given."""
     from harness import edge_list
 
     spec = next(iter(configs.values())).scaling
-    t_s, err = max_edge_errors(frames, edge_list(configs), spec, t0_ns)
+    t_s, err = max_edge_errors(frames, edge_list(configs), spec, t0_ns, reports=reports or ())
     return t0_ns + np.round(t_s * NS).astype(np.int64), err
 
 
@@ -181,9 +183,10 @@ def reconverged_ns(
     since_ns: int,
     tol_m: float = RECONVERGED_TOL_M,
     hold_s: float = RECONVERGED_HOLD_S,
+    reports: list[ControlReport] | None = None,
 ) -> int | None:
     """The first instant after since_ns from which max |e| < tol_m has held for hold_s."""
-    stamps, err = edge_errors([f for f in frames if f.stamp_ns >= since_ns], configs, t0_ns)
+    stamps, err = edge_errors([f for f in frames if f.stamp_ns >= since_ns], configs, t0_ns, reports)
     if stamps.size == 0:
         return None
     bad = np.flatnonzero(err >= tol_m)
@@ -199,7 +202,8 @@ def wait_reconverged(
 ) -> int:
     """Block until the formation has reconverged after since_ns; returns that instant (ns)."""
     found = wait_for(
-        lambda: reconverged_ns(tap.truth(since_ns), configs, t0_ns, since_ns, tol_m),
+        lambda: reconverged_ns(tap.truth(since_ns), configs, t0_ns, since_ns, tol_m,
+                               reports=tap.controls(since_ns=since_ns - NS)),
         timeout_s, what, poll_s=0.25,
     )
     return int(found)  # type: ignore[arg-type]
