@@ -136,3 +136,19 @@ def test_step_is_idempotent_for_the_same_instant():
     a = c.step(T0 + 10 * P, "ground hold")
     b = c.step(T0 + 10 * P, "ground hold")
     assert a == b and a.paused and a.mission_ns == 10 * P
+
+
+def test_a_paused_clock_takes_no_resume_from_an_agent_with_a_stale_view():
+    clocks, inbox = _fleet(3), {}
+    for k in range(0, 60):
+        _tick(clocks, k, {1: "neighbours [3] stale or lost"} if k >= 50 else {}, inbox=inbox)
+    # Agent 3 comes back from a freeze believing nobody wishes: it "resumes" on its own.
+    rogue = FleetClock(3, T0, P, MARGIN)
+    rogue.step(T0 + 55 * P, "neighbours [1] stale or lost")
+    rogue.step(T0 + 56 * P, "")
+    rogue.step(T0 + 70 * P, "")
+    msg = rogue.message(T0 + 70 * P, 1)
+    assert msg.anchor_ns > T0
+    clocks[2].observe(msg)
+    view = clocks[2].step(T0 + 71 * P, "")
+    assert view.paused and clocks[2].anchor_ns == T0 and view.mission_ns == 50 * P

@@ -15,7 +15,9 @@ same mission clock without a leader:
   agent that hears a clear late still resumes on the same clock (it only held longer).
 - After a resume the clock is mission(t) = frozen + (t - R): d(t), the rotation and the
   translation go on from where they stopped. Each message carries the sender's anchor
-  (frozen, R), so an agent that rejoins (a recovery, a restart) takes the fleet's clock.
+  (frozen, R), so an agent that rejoins (a restart) takes the fleet's clock; a paused agent
+  takes no anchor from a message (it works the resume out from the wishes: an agent that was
+  frozen may announce a resume from its stale view before it hears the others).
 - A dead agent's wish is forgotten (its liveliness token is gone: FleetClock.forget); its
   neighbours hold for it anyway, so the fleet stays paused while it is lost and resumes when
   it is back. If the only wishers died before anyone else wished, the pause ends at the
@@ -78,7 +80,6 @@ class FleetClock:
         self.paused = False
         self.frozen_ns = 0
         self._fallback_ns: int | None = None
-        self._paused_anchor_ns = t0_ns  # the anchor when this pause began
         self.heard = False  # a message of another agent of this mission came
         self.view = PauseView(paused=False, mission_ns=0)
 
@@ -96,7 +97,9 @@ class FleetClock:
             msg.paused,
         )
         self.heard = True
-        if msg.anchor_ns > self.anchor_ns:  # a resume we did not see (we joined late, or heard late)
+        if msg.anchor_ns > self.anchor_ns and not self.paused:
+            # A resume we did not see (we joined late). Paused, we work the resume out from the
+            # wishes ourselves: an agent that was frozen may announce one from a stale view.
             self.anchor_mission_ns, self.anchor_ns = msg.anchor_mission_ns, msg.anchor_ns
         return True
 
@@ -112,8 +115,6 @@ class FleetClock:
     def step(self, now_ns: int, own_cause: str) -> PauseView:
         """This agent's wish at now_ns ("" = none) and the fleet's pause that follows.
         Calling it again for the same instant and cause changes nothing."""
-        if self.paused and self.anchor_ns != self._paused_anchor_ns:
-            self.paused = False  # the fleet resumed while we waited (a message told us its anchor)
         self._own_wish(now_ns, own_cause)
         live = [self.own, *self.others.values()]
         active = [w for w in live if w.wishing or (w.clear_ns is not None and w.clear_ns > self.anchor_ns)]
@@ -131,7 +132,6 @@ class FleetClock:
         earliest = min(w.mission_ns for w in active)
         if not self.paused:
             self.paused = True
-            self._paused_anchor_ns = self.anchor_ns
             self.frozen_ns = min(self.running_mission_ns(now_ns), earliest)
         else:
             self.frozen_ns = min(self.frozen_ns, earliest)
