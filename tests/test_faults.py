@@ -291,6 +291,8 @@ def back_in_mission_ns(
 
     A resumed process publishes "running" for a tick or two before it reads its vehicle's
     HOLD heartbeat and goes to "error": only a streak that lasts past the settle time counts.
+    "holding" counts as running: back in the mission, an agent holds with the whole fleet
+    until the fleet pause that its absence caused is over (swarm.formation.pause).
     """
     log = sorted((st for st in h.status_log() if st.agent_id == agent and st.stamp_ns > since_ns),
                  key=lambda st: st.stamp_ns)
@@ -298,7 +300,7 @@ def back_in_mission_ns(
         return None
     first = None
     for st in log:
-        ok = st.state == "running" and st.mission_t0_ns == t0_ns
+        ok = st.state in ("running", "holding") and st.mission_t0_ns == t0_ns
         first = (first or st.stamp_ns) if ok else None
     return first
 
