@@ -260,15 +260,24 @@ def test_run_with_rejoin_monitor_hold_resume(gfleet: Fleet) -> None:
         wait_for(lambda: all(h.status(i).state == "holding" for i in (1, 2, 3, 4)), 5,
                  "every agent holding")
 
-        # Resume through the CLI (no scenario): the mission continues on the same clock.
+        # Resume through the CLI (no scenario): the mission clock stood through the hold (a
+        # ground hold is a fleet pause) and goes on from where it stopped.
+        resume_sent_ns = time.time_ns()
         resumed = gfleet.ground("resume", "--wait-agents", "5")
         assert resumed.returncode == 0, resumed.stderr
         assert sum(" acked" in line for line in resumed.stdout.splitlines()) == 4
         wait_for(lambda: all(h.status(i).state == "running" for i in (1, 2, 3, 4)), 5,
                  "every agent running after resume")
         wait_for(lambda: max(_speeds(h.truth()[-1])) > 0.1, 5, "the formation moving again")
-        report = h.controls(1)[-1]
-        assert report.t_s == pytest.approx((report.stamp_ns - t0) / NS, abs=0.05)
+        reports = h.controls(1)
+        held = {r.t_s for r in reports if acked_ns + NS // 2 <= r.stamp_ns <= resume_sent_ns}
+        assert len(held) == 1, sorted(held)[:5]  # the clock stood
+        flying = next(r for r in reports if r.stamp_ns > resume_sent_ns and not r.holding)
+        report = reports[-1]
+        assert flying.t_s == pytest.approx(held.pop(), abs=0.05)  # on from where it stopped
+        assert report.t_s == pytest.approx(flying.t_s + (report.stamp_ns - flying.stamp_ns) / NS, abs=0.05)
+        assert report.t_s == pytest.approx((report.stamp_ns - report.mission_t0_ns) / NS, abs=1e-6)
+        assert (report.mission_t0_ns - t0) / NS >= (resume_sent_ns - acked_ns) / NS - 0.1
 
         run.wait(RUN_DURATION_S + 60)
         log = gfleet.procs.log("ground_run")
