@@ -184,6 +184,10 @@ def test_the_report_lists_the_pause_and_judges_the_steady_state_on_the_mission_c
     print(f"steady state max |e| after the pause: {form['steady_state_max_abs_error_m']:.5f} m")
     assert form["steady_state_from_s"] > p["end_s"]
     assert form["steady_state_max_abs_error_m"] < 0.05  # raw maximum, nothing excluded
+    text = subprocess.run([PY, "-m", "swarm", "report", str(held_run.mcap)], cwd=REPO,
+                          capture_output=True, text=True, timeout=300).stdout
+    print(text)
+    assert "fleet pauses: 1" in text and "ground hold" in text
     w = form["angular_velocity_rad_s"]
     assert abs(w["measured"] - w["expected_mean"]) < 0.02 * abs(w["expected_mean"]), w
 
