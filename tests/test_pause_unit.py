@@ -152,3 +152,22 @@ def test_a_paused_clock_takes_no_resume_from_an_agent_with_a_stale_view():
     clocks[2].observe(msg)
     view = clocks[2].step(T0 + 71 * P, "")
     assert view.paused and clocks[2].anchor_ns == T0 and view.mission_ns == 50 * P
+
+
+def test_the_report_finds_each_pause_and_ignores_a_resume_announced_alone():
+    from swarm.recording.pause_report import mission_time, pause_episodes
+
+    clocks, inbox, sent = _fleet(), {}, []
+    for k in range(0, 200):
+        _tick(clocks, k, {2: "neighbours [3] stale or lost"} if 50 <= k < 100 else {}, inbox=inbox)
+        sent += [c.message(T0 + k * P, k) for c in clocks.values()]
+    rogue = FleetClock(3, T0, P, MARGIN)  # agent 3 back from a freeze, alone in its view
+    rogue.step(T0 + 60 * P, "neighbours [1] stale or lost")
+    rogue.step(T0 + 61 * P, "")
+    rogue.step(T0 + 70 * P, "")
+    sent.append(rogue.message(T0 + 70 * P, 999))
+    (p,) = pause_episodes(sent, T0)
+    assert p["agent"] == 2 and p["cause"] == "neighbours [3] stale or lost" and p["agents"] == [2, 3]
+    assert p["start_s"] == 50 * P / 1e9 and p["end_s"] == 105 * P / 1e9 and p["mission_s"] == 50 * P / 1e9
+    m = mission_time([0.5, 1.5, 2.5, 3.0], [p])
+    assert list(m) == [0.5, 1.0, 1.0 + (2.5 - 2.1), 1.0 + (3.0 - 2.1)]

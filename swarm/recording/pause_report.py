@@ -2,7 +2,8 @@
 
 From the recorded PauseWish messages (swarm/<fleet>/agent/<id>/pause, swarm.formation.pause):
 - each agent's wishes: (agent, since, clear, cause), one per onset;
-- the resumes: the distinct anchors (frozen mission time, resume instant) the agents published.
+- the resumes: the distinct anchors (frozen mission time, resume instant) the agents published
+  (those at least half of the agents heard after it announced).
 A pause is the span from the earliest onset after the previous resume to the next resume
 (open if the run ended paused); its cause and agent are those of that earliest wish, and it
 names every agent that wished in it. Times are seconds since the mission's t0, like the truth's t.
@@ -28,14 +29,21 @@ def pause_episodes(wishes: list[PauseWish], t0_ns: int | None) -> list[dict[str,
     if t0_ns is None:
         return []
     onsets: dict[tuple[int, int], PauseWish] = {}
-    anchors: dict[int, int] = {}
-    for w in wishes:
-        if w.t0_ns != t0_ns:
-            continue
+    announced: dict[int, tuple[int, set[int]]] = {}  # resume instant -> (frozen, who)
+    mine = [w for w in wishes if w.t0_ns == t0_ns]
+    for w in mine:
         if w.since_ns and (w.wishing or w.clear_ns is not None):
             onsets.setdefault((w.agent_id, w.since_ns), w)
         if w.anchor_ns > t0_ns:
-            anchors.setdefault(w.anchor_ns, w.anchor_mission_ns)
+            announced.setdefault(w.anchor_ns, (w.anchor_mission_ns, set()))[1].add(w.agent_id)
+    # A resume is the fleet's when at least half the agents heard after it announced it (an
+    # agent back from a freeze may announce one from its stale view, alone, and then the
+    # fleet's: swarm.formation.pause).
+    anchors: dict[int, int] = {}
+    for resume, (frozen, who) in announced.items():
+        heard = {w.agent_id for w in mine if w.stamp_ns >= resume}
+        if 2 * len(who & heard) >= len(heard):
+            anchors[resume] = frozen
     ordered = sorted(onsets.values(), key=lambda w: (w.since_ns, w.agent_id))
     out: list[dict[str, Any]] = []
     previous = t0_ns
