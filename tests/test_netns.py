@@ -10,7 +10,8 @@ private switch (a bridge in a hub namespace), with the very commands of docker-c
 - test_partition_of_one_agent (issue 9): each agent reaches its vehicle over its own
   point-to-point link (a companion computer's serial line to its autopilot), outside the switch.
   Phase 1 pulls agent 2's switch port only, as a drone losing its radio: agent 2 and its
-  neighbours (1, 3) hold naming the right stale neighbour, agent 4 (no neighbour of 2) flies on,
+  neighbours (1, 3) hold naming the right stale neighbour, agent 4 (no neighbour of 2) holds with
+  the fleet (the fleet-wide pause),
   the vehicle stays in OFFBOARD; the port comes back and they resume. Phase 2 cuts agent 2's
   port and serial line together (one network carries both in docker-compose): the vehicle
   fails safe; after the restore agent 2 flies the same mission again in OFFBOARD.
@@ -500,7 +501,8 @@ def test_partition_of_one_agent(netns_ok, procs: Procs, fleet: str, tmp_path: Pa
     assert all(min(n) > 300 for n in serial_packets.values()), serial_packets  # MAVLink went there
 
     # Phase 1. The neighbours hold naming 2 stale, agent 2 holds (its log: its reports cannot
-    # cross the cut), all within 1.5 s; agent 4, no neighbour of 2, flies on.
+    # cross the cut), all within 1.5 s; agent 4, no neighbour of 2, holds with the fleet (the
+    # fleet-wide pause) without counting 2 stale.
     hold1 = _neighbour_hold_s(watch, cut1, restore1)
     lines = _log_lines_since(agent_log, "holding:", cut1)
     assert lines and _log_time_ns(lines[0]) < restore1, agent_log[-3000:]
@@ -510,7 +512,8 @@ def test_partition_of_one_agent(netns_ok, procs: Procs, fleet: str, tmp_path: Pa
     assert all(t < 1.5 for t in hold1.values()), hold1
     for other in OTHERS:
         window = _between(watch.controls(other, cut1), cut1, restore1)
-        assert window and not any(r["holding"] or CUT in r["stale"] for r in window), other
+        assert window and not any(CUT in r["stale"] for r in window), other
+        assert any(r["holding"] and r["reason"].startswith("fleet pause") for r in window), other
     not_alive1 = _not_alive_s(watch, cut1)
     running1, small1 = _resume_s(watch, restore1, end1)
     # Vehicle 2 held still (truth from the plant's namespace) and stayed in OFFBOARD: agent 2
