@@ -99,9 +99,7 @@ def _pause_window(controls: dict[int, list[ControlReport]], after_ns: int) -> tu
 # --- lockstep: a scheduled ground hold --------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def held_run(tmp_path_factory) -> RunResult:
-    out = tmp_path_factory.mktemp("pause") / "hold"
+def _held(out: Path) -> RunResult:
     fleet = new_fleet("ph")
     base = free_port_base(8)
     tool = subprocess.Popen(
@@ -126,6 +124,26 @@ def held_run(tmp_path_factory) -> RunResult:
     run = RunResult(out, proc.returncode, proc.stdout, proc.stderr, fleet)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     return run
+
+
+@pytest.fixture(scope="module")
+def held_run(tmp_path_factory) -> RunResult:
+    return _held(tmp_path_factory.mktemp("pause") / "hold")
+
+
+def test_the_same_ground_hold_run_twice_gives_the_same_commands(held_run, tmp_path):
+    """Lockstep stays deterministic with a pause: the hold and the resume are on the schedule,
+    every agent decides on the same messages, so every command is the same in both runs."""
+    again = _held(tmp_path / "again")
+    t0a, ca, _ta, _wa = _read(held_run.mcap)
+    t0b, cb, _tb, _wb = _read(again.mcap)
+    end = 15 * NS  # the mission window (the stop's tail varies by a few steps)
+    first = {(a, r.stamp_ns - t0a): tuple(r.command_body_m_s) for a, rs in ca.items() for r in rs if r.stamp_ns - t0a <= end}
+    second = {(a, r.stamp_ns - t0b): tuple(r.command_body_m_s) for a, rs in cb.items() for r in rs if r.stamp_ns - t0b <= end}
+    assert len(first) > 2000 and first.keys() == second.keys()
+    differ = [k for k in first if first[k] != second[k]]
+    print(f"{len(first)} commands, {len(differ)} differ")
+    assert not differ, differ[:5]
 
 
 def test_a_ground_hold_pauses_every_agent_and_the_mission_clock(held_run):
