@@ -18,9 +18,12 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/swarm demo --out runs/demo --overwrite
 
+# Three lanes side by side (scripts/test_lanes.py): the real-time multi-process tests split by
+# file into two, and the lockstep ones (under nice: load only slows them) followed by the ~490
+# one-process tests. The first lane prints as it goes, the others when done; any failure fails.
 test: $(STAMP)
 	$(BIN)/python -m ruff check .
-	$(BIN)/python -m pytest -q --durations=25
+	$(BIN)/python scripts/test_lanes.py
 
 # The whole-run accuracy tests with the raw steady-state maximum held to < 0.05 m too, stalls of
 # the machine included (make test leaves the 0.5 s after each stall out): for a quiet machine.

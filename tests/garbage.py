@@ -39,6 +39,9 @@ from swarm.messages import (
     DesignRecord,
     EdgeReport,
     FleetCommand,
+    FleetEvent,
+    LockstepGate,
+    LockstepGateReply,
     LoopTiming,
     MuComponents,
     NeighbourInput,
@@ -102,6 +105,10 @@ def example_messages(fleet: str = "f", agent_id: int = 1) -> dict[type, Any]:
         TruthFrame: TruthFrame(stamp_ns=1, t=None, vehicles=[
             TruthVehicle(id=1, position=[0.0, 0.0, -10.0], velocity=[0.0, 0.0, 0.0], yaw=0.0)]),
         ClockSample: ClockSample(stamp_ns=1, step=0, period_ns=20_000_000, members=[1]),
+        FleetEvent: FleetEvent(stamp_ns=2, t_s=8.0, kind="fault", process=f"agent{agent_id}",
+                               agent=agent_id, action="kill", detail="faults[0]"),
+        LockstepGate: LockstepGate(op="release", gate_ns=5, leave=[agent_id], join=[], mute=[agent_id]),
+        LockstepGateReply: LockstepGateReply(ok=False, sim_ns=3, reason="gate past"),
     }
 
 
@@ -313,6 +320,7 @@ def fleet_layout(fleet: str, agent_ids: Iterable[int]) -> dict[str, type]:
         layout[keys.agent_status(fleet, i)] = AgentStatus
         layout[keys.agent_ack(fleet, i)] = CommandAck
         layout[keys.agent_config_active(fleet, i)] = AgentConfig
+        layout[keys.agent_pause(fleet, i)] = PauseWish
     return layout
 
 

@@ -52,8 +52,12 @@ def _udp_free(port: int) -> bool:
         s.close()
 
 
-def free_port_base(count: int, lo: int = 20000, hi: int = 60000) -> int:
-    """A base port such that base..base+count-1 are free UDP ports on loopback right now."""
+def free_port_base(count: int, lo: int = 20000, hi: int = 32700) -> int:
+    """A base port such that base..base+count-1 are free UDP ports on loopback right now.
+
+    Below Linux's ephemeral range (32768-60999): a port picked there can be handed to any
+    socket bound to port 0 (a Zenoh link, a resolver) before the test's process binds it (seen
+    in a clean-clone run of 2026-12-22: an agent refused its port as taken)."""
     rng = random.Random(uuid.uuid4().int)
     for _ in range(200):
         base = rng.randrange(lo, hi - count)
@@ -120,12 +124,13 @@ _compose_prepare: Child | None = None
 def start_compose_prepare(log_dir: Path) -> None:
     """scripts/compose_test.py --prepare in the background (podman, base image, wheels, image):
     on a fresh machine that is ~2 minutes, mostly downloads and unpacking, spent while the
-    first tests run. test_compose waits for it (compose_prepared) before its own runs."""
+    first tests run. test_compose waits for it (compose_prepared) before its own runs. Under
+    nice: the real-time tests running meanwhile get the cores first."""
     global _compose_prepare
     if _compose_prepare is None:
         log_dir.mkdir(parents=True, exist_ok=True)
         _compose_prepare = start(
-            [PY, str(REPO / "scripts" / "compose_test.py"), "--prepare", "--out", str(log_dir)],
+            ["nice", "-n", "10", PY, str(REPO / "scripts" / "compose_test.py"), "--prepare", "--out", str(log_dir)],
             name="compose-prepare", log=log_dir / "prepare.log", cwd=REPO,
         )
 

@@ -27,6 +27,7 @@ import numpy as np
 
 from swarm.formation import scaling
 from swarm.messages import DesignRecord
+from swarm.recording.event_report import fault_lines, fault_section
 from swarm.recording.pause_report import mission_time, pause_episodes, pause_lines
 from swarm.recording.phase_report import desired_for_pairs, mission_of, phase_lines, phase_section
 from swarm.recording.rundata import RunData, load_run
@@ -469,6 +470,7 @@ def build_report(
             "phases": phase_section(run, mission) if mission is not None else None,
             "pauses": pause_episodes(run.pause_wishes, run.t0_ns),
             "safety": safety_section(run),
+            "faults": fault_section(run, geo),
             "loop": _loop(run),
             "messages": messages,
             "messages_total": {
@@ -565,6 +567,7 @@ def format_report(rep: dict[str, Any]) -> str:
     if rep.get("phases"):
         lines += phase_lines(rep["phases"])
     lines += safety_lines(rep.get("safety")) + pause_lines(rep.get("pauses"))
+    lines += fault_lines(rep.get("faults"))
     loop = rep["loop"]
     if loop["agents_reporting"]:
         lat, age = loop["latency_ms"], loop["data_age_ms"]

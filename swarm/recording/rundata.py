@@ -33,6 +33,7 @@ from swarm.messages import (
     ControlReport,
     DesignRecord,
     FleetCommand,
+    FleetEvent,
     PauseWish,
     TruthFrame,
     decode,
@@ -138,6 +139,7 @@ class RunData:
     read_state: ReadState = field(default_factory=ReadState)
     warnings: list[str] = field(default_factory=list)
     pause_wishes: list[PauseWish] = field(default_factory=list)  # the fleet pause (pause_report)
+    events: list[FleetEvent] = field(default_factory=list)  # swarm/<fleet>/events, in log order
 
 
 def _design_from_metadata(meta: dict[str, dict[str, str]]) -> DesignRecord | None:
@@ -198,6 +200,8 @@ def load_run(path: str | Path) -> RunData:
                         run.end_ns = end
             elif kind is PauseWish:
                 run.pause_wishes.append(decode(rec.data, PauseWish))
+            elif kind is FleetEvent:
+                run.events.append(decode(rec.data, FleetEvent))
             elif kind is AgentStatus:
                 status = decode(rec.data, AgentStatus)
                 if run.t0_ns is None and status.mission_t0_ns is not None:
