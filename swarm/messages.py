@@ -212,6 +212,7 @@ class PauseWish(_Msg, kw_only=True):
     anchor_ns: StampNs = 0
     paused: bool = False
     resume_at_ns: StampNs | None = None
+    frozen_ns: int | None = None  # paused: the mission time this agent's clock stands at
 
 
 

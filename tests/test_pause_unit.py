@@ -171,3 +171,57 @@ def test_the_report_finds_each_pause_and_ignores_a_resume_announced_alone():
     assert p["start_s"] == 50 * P / 1e9 and p["end_s"] == 105 * P / 1e9 and p["mission_s"] == 50 * P / 1e9
     m = mission_time([0.5, 1.5, 2.5, 3.0], [p])
     assert list(m) == [0.5, 1.0, 1.0 + (2.5 - 2.1), 1.0 + (3.0 - 2.1)]
+
+
+def test_an_agent_back_from_a_freeze_resumes_on_the_fleet_clock():
+    """The message order of the lockstep SIGSTOP run that left agent 2 one period off (seen in
+    the suite's R3 and reproduced with the plant at --speed max): agent 2 freezes in its tick
+    123; 1 and 3 hold for it from 124 (the fleet stands at 124). Back, agent 2 finishes tick 123
+    on its stale view (1 and 3 not alive in it), wishes, clears at 130 and resumes alone at 135:
+    nobody heard that private pause, its own anchor is now 135. Its messages reach the fleet
+    only at 400, together with the fleet's reaching it; 1 and 3 clear at 420. The fleet took
+    2's wish (since 123, cleared after their anchor t0) as the earliest onset, agent 2 did not
+    (cleared before its own anchor): the same messages, two minima. Each paused clock's
+    message says where it stands, and every clock takes the lowest of those it holds, so all
+    resume on one clock."""
+    clocks = _fleet()
+    inbox: dict[int, list[PauseWish]] = {}
+    held: list[PauseWish] = []  # agent 2's messages while the others cannot hear it
+
+    def publish(i: int, k: int, to: list[int]) -> None:
+        msg = decode(encode(clocks[i].message(T0 + k * P, k)), PauseWish)
+        for j in to:
+            inbox.setdefault(j, []).append(msg)
+
+    def step(i: int, k: int, cause: str = ""):
+        for msg in inbox.pop(i, []):
+            clocks[i].observe(msg)
+        return clocks[i].step(T0 + k * P, cause)
+
+    for k in range(0, 123):
+        _tick(clocks, k, {}, inbox=inbox)
+    rest = [1, 3, 4]
+    for k in range(123, 400):  # agent 2 frozen: the fleet goes on without it
+        for i in rest:
+            step(i, k, "neighbours [2] stale or lost" if i in (1, 3) and k >= 124 else "")
+        for i in rest:
+            publish(i, k, [j for j in rest if j != i])
+    assert all(clocks[i].paused and clocks[i].frozen_ns == 124 * P for i in rest)
+    inbox.pop(2, None)  # what the fleet said meanwhile never reached agent 2
+    for k in range(123, 136):  # agent 2 back, alone on its stale view
+        step(2, k, "neighbours [1, 3] stale or lost" if k < 130 else "")
+        held.append(decode(encode(clocks[2].message(T0 + k * P, k)), PauseWish))
+    assert not clocks[2].paused and clocks[2].anchor_ns == T0 + 135 * P
+    for j in rest:
+        inbox.setdefault(j, []).extend(held)
+    views = {}
+    for k in range(400, 500):  # one fleet again: everyone hears everyone, 1 and 3 clear at 420
+        for i in clocks:
+            causes = "neighbours [2] stale or lost" if i in (1, 3) and k < 420 else ""
+            views[i] = step(i, k, causes)
+        for i in clocks:
+            publish(i, k, [j for j in clocks if j != i])
+    anchors = {i: (c.anchor_mission_ns, c.anchor_ns) for i, c in clocks.items()}
+    assert len(set(anchors.values())) == 1, anchors
+    assert len({v.mission_ns for v in views.values()}) == 1
+    assert not any(v.paused for v in views.values())

@@ -63,6 +63,7 @@ class _Wish:
     clear_ns: int | None = None
     stamp_ns: int = 0
     paused: bool = False
+    frozen_ns: int | None = None  # where its clock stood when it sent this (paused only)
 
 
 class FleetClock:
@@ -94,7 +95,7 @@ class FleetClock:
             return False
         self.others[msg.agent_id] = _Wish(
             msg.agent_id, msg.wishing, msg.cause, msg.since_ns, msg.mission_ns, msg.clear_ns, msg.stamp_ns,
-            msg.paused,
+            msg.paused, msg.frozen_ns if msg.paused else None,
         )
         self.heard = True
         if msg.anchor_ns > self.anchor_ns and not self.paused:
@@ -126,22 +127,35 @@ class FleetClock:
             # Every wisher of this pause is gone: resume at the instant we noticed + margin.
             if self._fallback_ns is None:
                 self._fallback_ns = snap_up(now_ns + self.margin_ns, self.t0_ns, self.period_ns)
+            self._stand(now_ns, self.frozen_ns)
             return self._resume_or_wait(now_ns, self._fallback_ns, "the agents that paused are gone")
         self._fallback_ns = None
         first = min(active, key=lambda w: (w.since_ns, w.agent_id))
         earliest = min(w.mission_ns for w in active)
-        if not self.paused:
-            self.paused = True
-            self.frozen_ns = min(self.running_mission_ns(now_ns), earliest)
-        else:
-            self.frozen_ns = min(self.frozen_ns, earliest)
-        self.frozen_ns = max(self.frozen_ns, self.anchor_mission_ns)
+        self._stand(now_ns, earliest)
         cause = f"agent {first.agent_id}: {first.cause}"
         if wishing:
             self.view = PauseView(paused=True, mission_ns=self.frozen_ns, cause=cause)
             return self.view
         resume_ns = snap_up(max(w.clear_ns or 0 for w in active) + self.margin_ns, self.t0_ns, self.period_ns)
         return self._resume_or_wait(now_ns, resume_ns, cause)
+
+    def _stand(self, now_ns: int, earliest_ns: int) -> None:
+        """Where the clock stands in this pause: the earliest onset's mission time, and never
+        above where any other paused clock says it stands (their messages carry it). Clocks can
+        see a different earliest onset from the same messages (an agent back from a freeze ran
+        a pause of its own on its stale view, resumed alone, and so counts its old wish as over
+        where the others count it in); taking the lowest standing time that any paused clock
+        publishes makes them agree: in lockstep every paused agent holds every other paused
+        agent's message of the previous tick (agent_proc.pause_sync), so at the resume tick all
+        take the same minimum."""
+        standing = [w.frozen_ns for w in self.others.values() if w.paused and w.frozen_ns is not None]
+        if not self.paused:
+            self.paused = True
+            self.frozen_ns = min(self.running_mission_ns(now_ns), earliest_ns, *standing)
+        else:
+            self.frozen_ns = min(self.frozen_ns, earliest_ns, *standing)
+        self.frozen_ns = max(self.frozen_ns, self.anchor_mission_ns)
 
     def _resume_or_wait(self, now_ns: int, resume_ns: int, cause: str) -> PauseView:
         if now_ns < resume_ns:
@@ -183,4 +197,5 @@ class FleetClock:
             anchor_ns=self.anchor_ns,
             paused=view.paused,
             resume_at_ns=view.resume_at_ns,
+            frozen_ns=self.frozen_ns if view.paused else None,
         )
