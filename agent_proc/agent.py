@@ -425,6 +425,7 @@ class Agent(FleetCommands, LockstepLoop, PauseSync):
             command_clipped=out.clipped,
             phase=out.phase,
             mission_t0_ns=self._mission_t0_ns,
+            coast_body_m_s=self._coast_body_m_s,
         )
         self.control_pub.put(report)
 

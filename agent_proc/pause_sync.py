@@ -6,6 +6,9 @@ in a Zenoh callback). The decision is swarm.formation.pause.FleetClock's, the sa
 every agent: the fleet holds while any live agent wishes (a stale or lost neighbour, a ground
 hold), the mission clock stands, and everyone resumes at the announced common instant.
 
+A pause for silent neighbours coasts first: until their vehicles' failsafe (the wish's
+coast_until_ns) every agent flies its last command of the law, then holds (_compute_paused).
+
 Published: on every change, every tick while the fleet is paused, else every PAUSE_BEAT_S.
 Forgotten: the wish of an agent whose liveliness token is gone.
 
@@ -60,6 +63,8 @@ class PauseSync:
         self._pause_joined_ns = 0
         self._pause_late: set[int] = set()
         self._mission_t0_ns: int | None = None  # the epoch the last tick's law took
+        self._law_body_m_s: list[float] | None = None  # the last command of the law (a coast flies it)
+        self._coast_body_m_s: list[float] | None = None  # what the last tick coasted with (its report)
 
     def _clock_for(self: Agent, t0_ns: int, now_ns: int) -> FleetClock:
         clock = self.fleet_clock
@@ -68,11 +73,20 @@ class PauseSync:
             margin = RESUME_MARGIN_TICKS * period
             if not self.opts.lockstep:
                 margin = max(margin, int(RESUME_MARGIN_S * NS_PER_S))
-            clock = self.fleet_clock = FleetClock(self.me, t0_ns, period, margin)
+            clock = self.fleet_clock = FleetClock(self.me, t0_ns, period, margin, self._setpoint_loss_ns())
             self._pause_cause = ""
+            self._law_body_m_s = None
             self._pause_last = None
             self._pause_joined_ns = now_ns
         return clock
+
+    def _setpoint_loss_ns(self: Agent) -> int | None:
+        """How long our vehicle flies its last setpoint if we fall silent: the autopilot's
+        setpoint-loss failsafe (PX4 COM_OF_LOSS_T, ArduPilot GUID_TIMEOUT) at the value the
+        conventions take it to have (swarm.mavlink.px4 / ardupilot; not read from the vehicle)."""
+        autopilot = self.link.autopilot
+        loss_s = autopilot.setpoint_timeout_s if autopilot is not None else 0.0
+        return int(loss_s * NS_PER_S) if loss_s > 0 else None
 
     def _pause_feed(self: Agent, clock: FleetClock, now_ns: int) -> None:
         """Take the messages that decide this tick (lockstep: those stamped before it)."""
@@ -124,15 +138,18 @@ class PauseSync:
                 return
             time.sleep(0.0005)
 
-    def _pause_view(self: Agent, now_ns: int, cause: str | None = None) -> PauseView:
-        """The fleet's pause at this tick (cause: this agent's own wish; None = as before)."""
+    def _pause_view(
+        self: Agent, now_ns: int, cause: str | None = None, coast_until_ns: int | None = None
+    ) -> PauseView:
+        """The fleet's pause at this tick (cause: this agent's own wish; None = as before;
+        coast_until_ns: a new wish's coast)."""
         assert self.t0_ns is not None
         clock = self._clock_for(self.t0_ns, now_ns)
         if cause is None:
             self._pause_feed(clock, now_ns)
             cause = self._pause_cause
         self._pause_cause = cause
-        view = clock.step(now_ns, cause)
+        view = clock.step(now_ns, cause, coast_until_ns)
         if (
             not view.paused
             and not clock.heard
@@ -147,26 +164,45 @@ class PauseSync:
         self: Agent, cfg: Any, own: Any, neighbours: Any, control_ns: int, not_alive: list[int]
     ) -> control.ControlOutput:
         """The tick's command with the fleet pause: the law on the fleet's mission clock, or a
-        hold while the fleet is paused (hold reason "fleet pause: agent i: why")."""
+        hold while the fleet is paused (hold reason "fleet pause: agent i: why").
+
+        A pause for silent neighbours first coasts: their vehicles fly their last setpoint until
+        their failsafe (the wish's coast_until_ns: last state + setpoint-loss time), so every
+        agent flies its own last command of the law until then, and the whole fleet moves as
+        the silent vehicles do (a constant velocity each: over the paper square's 0.5 s, a
+        similarity of the shape to within the law's curvature), then holds. The mission clock
+        stands from the pause's onset all the same."""
         commanded = self.commanded_hold
 
         def compute(view: PauseView) -> control.ControlOutput:
             reason = control.COMMANDED_HOLD if commanded else ""
+            coast = None
             if view.paused and not commanded:
                 reason = f"{control.FLEET_PAUSE}: {view.cause}"
+                if view.coasting(control_ns):
+                    coast = self._law_body_m_s
             return control.compute_command(
                 cfg, own, neighbours, control_ns, view.epoch_ns(control_ns),
-                not_alive=not_alive, hold_reason=reason,
+                not_alive=not_alive, hold_reason=reason, coast_body_m_s=coast,
             )
 
         view = self._pause_view(control_ns)
         out = compute(view)
         cause = self._own_cause(out, commanded)
         if cause != self._pause_cause:
-            again = self._pause_view(control_ns, cause)
+            assert self.fleet_clock is not None
+            silent = {j: neighbours[j].stamp_ns for j in out.stale_neighbours if j in neighbours}
+            coast_until = self.fleet_clock.coast_until(silent) if cause and not commanded else None
+            again = self._pause_view(control_ns, cause, coast_until)
             if again != view:
                 view, out = again, compute(again)
         self._mission_t0_ns = view.epoch_ns(control_ns)
+        coasted = out.holding and out.hold_reason.endswith(control.COASTING)
+        self._coast_body_m_s = self._law_body_m_s if coasted else None
+        if not out.holding:
+            self._law_body_m_s = [float(x) for x in out.command_body_m_s]
+        elif not coasted:
+            self._law_body_m_s = None  # a coast flies the command of the tick just before, no older
         return out
 
     @staticmethod

@@ -186,6 +186,9 @@ class ControlReport(_Msg, kw_only=True):
     phase: int = 0  # the mission phase this tick flew (0: the base configuration, ConfigPhase.phase)
     # The tick's mission epoch: stamp_ns - t_s, i.e. t0 plus the fleet pauses so far (None: t0).
     mission_t0_ns: StampNs | None = None
+    # Coasting in a fleet pause (swarm.formation.pause): the velocity flown instead of the hold,
+    # this agent's last command of the law before the pause (None: not coasting).
+    coast_body_m_s: Vec | None = None
 
 
 class PauseWish(_Msg, kw_only=True):
@@ -213,6 +216,12 @@ class PauseWish(_Msg, kw_only=True):
     paused: bool = False
     resume_at_ns: StampNs | None = None
     frozen_ns: int | None = None  # paused: the mission time this agent's clock stands at
+    # A wish for silent neighbours: until when their vehicles fly their last setpoint (the fleet
+    # coasts with them until then, then holds); None: no coast.
+    coast_until_ns: StampNs | None = None
+    # How long this agent's vehicle flies its last setpoint once the agent falls silent (PX4
+    # COM_OF_LOSS_T, ArduPilot GUID_TIMEOUT): its neighbours' coast when it does.
+    setpoint_loss_ns: int | None = None
 
 
 

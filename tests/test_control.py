@@ -14,6 +14,7 @@ from swarm.messages import (
     AgentConfig,
     AgentState,
     ConfigEdge,
+    ConfigSafety,
     ControlReport,
     LoopTiming,
     MuComponents,
@@ -205,6 +206,32 @@ def test_holding_keeps_the_altitude_in_2d_and_stops_in_3d():
     assert out.command_body_m_s[2] < 0  # climbing is negative down
     cfg3 = make_config(1, dims=3)
     assert control.compute_command(cfg3, low, {}, NOW_NS, T0_NS).command_body_m_s.tolist() == [0, 0, 0]
+
+
+def test_a_fleet_pause_coasts_with_the_given_velocity_only_when_nothing_else_holds_it():
+    states = world(P_NOW, [0.2] * 4)
+    cfg = make_config(1)
+    pause = f"{control.FLEET_PAUSE}: agent 1: neighbours [2] stale or lost"
+    coast = [1.5, -0.5, 0.3]
+    out = control.compute_command(cfg, states[1], states, NOW_NS, T0_NS, not_alive=[2], hold_reason=pause,
+                                  coast_body_m_s=coast)
+    held = control.compute_command(cfg, states[1], states, NOW_NS, T0_NS, not_alive=[2], hold_reason=pause)
+    # 2D: the coast's horizontal velocity, the hold's altitude loop; still a hold (the pause's).
+    assert out.holding and out.hold_reason.endswith(control.COASTING) and out.stale_neighbours == [2]
+    assert out.command_body_m_s.tolist() == [1.5, -0.5, held.command_body_m_s[2]]
+    cfg3 = make_config(1, dims=3)
+    out3 = control.compute_command(cfg3, states[1], states, NOW_NS, T0_NS, hold_reason=pause, coast_body_m_s=coast)
+    assert out3.command_body_m_s.tolist() == coast
+    # Not on a ground hold, nor with its own state stale, nor under a safety guard.
+    ground = control.compute_command(cfg, states[1], states, NOW_NS, T0_NS, hold_reason=control.COMMANDED_HOLD,
+                                     coast_body_m_s=coast)
+    assert ground.command_body_m_s[:2].tolist() == [0.0, 0.0]
+    stale_own = make_state(1, [P_NOW[0][0], P_NOW[0][1], -ALT_M], stamp_ns=NOW_NS - 10**9)
+    out = control.compute_command(cfg, stale_own, states, NOW_NS, T0_NS, hold_reason=pause, coast_body_m_s=coast)
+    assert out.command_body_m_s[:2].tolist() == [0.0, 0.0]
+    guarded = msgspec.structs.replace(cfg, safety=ConfigSafety(min_separation_m=1.0))
+    out = control.compute_command(guarded, states[1], states, NOW_NS, T0_NS, hold_reason=pause, coast_body_m_s=coast)
+    assert out.command_body_m_s[:2].tolist() == [0.0, 0.0]
 
 
 def test_altitude_loop_uses_local_height_above_home():

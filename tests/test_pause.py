@@ -7,7 +7,14 @@
   report lists the pause; replay --verify recomputes every command.
 - Lockstep, agent 2 frozen (SIGSTOP) and continued (SIGCONT) on sim time: every agent holds
   within one control period of the first (sim time), all on the same mission clock, and the
-  fleet resumes and reconverges.
+  fleet resumes and reconverges; the whole shape (vehicle 2's included) keeps within 0.3 m.
+- Issue 16's acceptance, lockstep: `swarm run scenarios/paper_square_stop.toml --lockstep`
+  ([[faults]] stop agent 2 at 12 s, cont at 13 s). Vehicle 2 flies its last setpoint until its
+  failsafe (COM_OF_LOSS_T, 0.5 s); the fleet coasts with it, each on its last command, then
+  holds: over [12, 16] s the shape error against the best-fitting scale of the desired shape
+  stays < 0.3 m, after the resume the steady state is < 0.05 m and the rotation rate is the
+  paper's (w / (1 + s(t)) on the mission clock) within 2%; the report lists the pause and replay
+  --verify recomputes every command, the coasts included.
 - Real time, the agent that triggered a pause dies: the fleet keeps holding for it (its
   neighbours do), and resumes once it is restarted: never wedged. Only what load cannot break.
 
@@ -307,6 +314,9 @@ def test_a_frozen_agent_pauses_the_whole_fleet_on_one_clock_in_lockstep(tmp_path
     kept = max(_shape_error_m(f, others) for f in during)
     print(f"shape error (best-fit scale) during the pause: {worst:.4f} m (all), {kept:.4f} m (1, 3, 4)")
     assert kept < 0.3
+    # The fleet coasts with vehicle 2 until its failsafe (agent_proc.pause_sync): the whole shape
+    # keeps too (it bent 1.4 m when the others stopped at once).
+    assert worst < 0.3
     late = [f for f in truth if f.stamp_ns >= resume_ns + 5 * NS and f.t is not None]
     assert late, "no mission left after the resume"
     rep = json.loads(subprocess.run(
@@ -320,6 +330,103 @@ def test_a_frozen_agent_pauses_the_whole_fleet_on_one_clock_in_lockstep(tmp_path
     print(f"steady state max |e|: {rep['formation']['steady_state_max_abs_error_m']:.5f} m")
     assert rep["formation"]["steady_state_max_abs_error_m"] < 0.05
     assert all(w.t0_ns == t0 for w in wishes)
+
+
+# --- issue 16's acceptance: [[faults]] stop agent 2 at 12 s, cont at 13 s (lockstep) ---------------
+
+
+STOP_SCENARIO = REPO / "scenarios" / "paper_square_stop.toml"
+
+
+@pytest.fixture(scope="module")
+def stop_run(tmp_path_factory) -> RunResult:
+    out = tmp_path_factory.mktemp("pause") / "stop"
+    fleet = new_fleet("pst")
+    base = free_port_base(8)
+    proc = subprocess.run(
+        [PY, "-m", "swarm", "run", str(STOP_SCENARIO), "--lockstep", "--out", str(out), "--fleet", fleet,
+         "--agent-port-base", str(base), "--plant-port-base", str(base + 4)],
+        cwd=REPO, capture_output=True, text=True, timeout=600,
+    )
+    run = RunResult(out, proc.returncode, proc.stdout, proc.stderr, fleet)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    return run
+
+
+def acceptance_numbers(mcap: Path, rep: dict, window_s=(12.0, 16.0), after_s: float = 16.0,
+                       end_s: float = 19.9) -> dict:
+    """Issue 16's first acceptance from the plant's truth: the shape error against the best-fitting
+    scale over window_s, and over [after_s, end_s] the max edge error against d(t) = (1 + s(t)) d*
+    and the rotation rate against the paper's w / (1 + s(t)), both on the fleet's mission clock."""
+    from swarm.recording.pause_report import mission_time
+
+    design = load_design(mcap)
+    edges = [(e.tail, e.head, e.distance) for e in design.edges]
+    _t0, _controls, truth, _wishes = _read(mcap)
+    frames = [f for f in truth if f.t is not None]
+    shape = max(_shape_error_m(f, edges) for f in frames if window_s[0] <= f.t <= window_s[1])
+    late = [f for f in frames if after_s <= f.t <= end_s]
+    t = np.array([f.t for f in late])
+    m = mission_time(t, rep["pauses"])
+    d = np.array([dd for _a, _b, dd in edges])
+    worst = 0.0
+    for f, mm in zip(late, m, strict=True):
+        pos = {v.id: np.asarray(v.position, dtype=float) for v in f.vehicles}
+        lengths = np.array([np.linalg.norm(pos[a] - pos[b]) for a, b, _ in edges])
+        worst = max(worst, float(np.max(np.abs(lengths - float(scaling.scale_of_t(design.scaling, mm)) * d))))
+    angle = np.unwrap([_angle(f) for f in late])
+    measured = (angle[-1] - angle[0]) / (t[-1] - t[0])
+    w = float(design.angular_velocity)
+    rate = w / np.array([float(scaling.scale_of_t(design.scaling, mm)) for mm in m])
+    expected = float(np.sum((rate[1:] + rate[:-1]) / 2 * np.diff(m)) / (t[-1] - t[0]))
+    return {"shape_m": shape, "steady_m": worst, "rate_measured": float(measured), "rate_expected": expected,
+            "rate_error": abs(abs(measured) - abs(expected)) / abs(expected)}
+
+
+@pytest.mark.lockstep
+def test_a_stopped_agent_bends_the_shape_less_than_0_3_m_and_the_fleet_comes_back_on_the_papers_motion(stop_run):
+    rep = json.loads((stop_run.out / "report.json").read_text())
+    (p,) = rep["pauses"]
+    # The stop gate is at 12 s: agent 2's neighbours hold on the next tick, for it; the pause
+    # coasts until vehicle 2's failsafe (its last state at 12 s + COM_OF_LOSS_T 0.5 s).
+    assert p["start_s"] == pytest.approx(12.02) and p["agent"] in (1, 3) and "neighbours [2]" in p["cause"], p
+    assert p["coast_until_s"] == pytest.approx(12.5) and p["mission_s"] == pytest.approx(12.5), p
+    assert p["end_s"] is not None and p["end_s"] < 16.0, p
+    t0, controls, _truth, _wishes = _read(stop_run.mcap)
+    first, resumed = _pause_window(controls, t0 + 12 * NS)
+    held = [ns for a, ns in first.items() if a != 2]  # 2 holds only once it is back
+    assert max(held) - min(held) <= PERIOD_NS, first  # 4 one tick after its neighbours
+    assert len(set(resumed.values())) == 1, resumed  # all four on one tick
+    later = {r.mission_t0_ns for rs in controls.values() for r in rs if r.stamp_ns >= resumed[1]}
+    assert len(later) == 1, later  # one mission clock
+    coasts = {a: [r for r in rs if r.coast_body_m_s is not None] for a, rs in controls.items() if a != 2}
+    assert all(coasts.values()), {a: len(c) for a, c in coasts.items()}
+    assert all(max(r.stamp_ns for r in c) == t0 + int(12.5 * NS) for c in coasts.values())
+    n = acceptance_numbers(stop_run.mcap, rep)
+    print(f"acceptance (lockstep): shape error over [12, 16] s {n['shape_m']:.4f} m, steady state after the"
+          f" resume {n['steady_m']:.5f} m, rotation {n['rate_measured']:.5f} rad/s for {n['rate_expected']:.5f}"
+          f" ({100 * n['rate_error']:.2f} %)")
+    assert n["shape_m"] < 0.3
+    assert n["steady_m"] < 0.05
+    assert n["rate_error"] < 0.02
+
+
+@pytest.mark.lockstep
+def test_replay_verifies_every_command_of_the_stop_run_the_coasts_included(stop_run):
+    """Every recorded command is recomputed, each coast checked to be its agent's last command of
+    the law. A tick may name agent 2's last state that never reached the recorder (in flight
+    when the launcher stopped it: its neighbour had it, the recorder's link went with the
+    lease): that tick cannot be re-simulated, and nothing else may be missing."""
+    from swarm.recording.replay import verify
+
+    t0, _controls, _truth, _wishes = _read(stop_run.mcap)
+    result = verify(stop_run.mcap)
+    for _aid, verdict in sorted(result.agents.items()):
+        print(verdict.text(result.tolerance))
+        assert verdict.ticks > 800 and verdict.mismatches == 0, verdict.first_mismatch
+        for what in verdict.missing:
+            found = re.search(r"state seq \d+ of agent 2 \(stamp (\d+)\) is not recorded", what)
+            assert found and 12 * NS <= int(found[1]) - t0 <= 12 * NS + PERIOD_NS, what
 
 
 # --- real time: the agent that triggered the pause dies --------------------------------------

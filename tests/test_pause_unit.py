@@ -225,3 +225,34 @@ def test_an_agent_back_from_a_freeze_resumes_on_the_fleet_clock():
     assert len(set(anchors.values())) == 1, anchors
     assert len({v.mission_ns for v in views.values()}) == 1
     assert not any(v.paused for v in views.values())
+
+
+def test_a_pause_for_a_silent_neighbour_coasts_until_its_vehicle_fails_safe_then_holds():
+    """Agent 1 wishes for neighbour 2, silent since tick 100 (its last state), whose vehicle flies
+    its last setpoint for 0.5 s (25 ticks, from 2's messages): every clock coasts until tick
+    125 and holds after; the mission clock runs through the coast (the vehicles fly the
+    mission's motion, to first order) and stands where they stop."""
+    loss = 25 * P
+    clocks = {i: FleetClock(i, T0, P, MARGIN, setpoint_loss_ns=loss) for i in range(1, 5)}
+    inbox: dict[int, list[PauseWish]] = {}
+    for k in range(0, 101):
+        _tick(clocks, k, {}, inbox=inbox)
+    assert clocks[1].coast_until({2: T0 + 100 * P}) == T0 + 125 * P
+    assert clocks[1].coast_until({7: T0 + 100 * P}) == T0 + 125 * P  # unknown agent: our own loss time
+    views = []
+    for k in range(101, 160):
+        cause = "neighbours [2] stale or lost" if k < 150 else ""
+        # Agent 1's own wish, with its coast (the agent's tick does this; _tick then repeats it).
+        clocks[1].step(T0 + k * P, cause, clocks[1].coast_until({2: T0 + 100 * P}))
+        views.append(_tick({i: c for i, c in clocks.items() if i != 2}, k, {1: cause}, inbox=inbox))
+    by_k = {k: v for k, v in zip(range(101, 160), views, strict=True)}
+    assert by_k[101][1].paused and by_k[101][1].coasting(T0 + 101 * P)
+    assert all(by_k[k][i].coasting(T0 + k * P) for k in range(102, 126) for i in (1, 3, 4))
+    assert not any(by_k[k][i].coasting(T0 + k * P) for k in range(126, 150) for i in (1, 3, 4))
+    assert {by_k[k][i].mission_ns for k in range(102, 150) for i in (1, 3, 4)} == {125 * P}
+
+
+def test_a_ground_hold_does_not_coast():
+    c = FleetClock(1, T0, P, MARGIN, setpoint_loss_ns=25 * P)
+    view = c.step(T0 + 10 * P, "ground hold")
+    assert view.paused and not view.coasting(T0 + 10 * P) and view.mission_ns == 10 * P

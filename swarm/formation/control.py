@@ -35,7 +35,7 @@ within the lookahead.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Collection, Mapping
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -71,6 +71,7 @@ __all__ = [
     "replay_command",
     "COMMANDED_HOLD",
     "FLEET_PAUSE",
+    "COASTING",
     "ALTITUDE_GAIN_PER_S",
     "MAX_CLIMB_M_S",
     "VALIDATION_HORIZON_S",
@@ -78,6 +79,7 @@ __all__ = [
 
 COMMANDED_HOLD = "commanded hold"
 FLEET_PAUSE = "fleet pause"  # the hold of the fleet-wide pause (swarm.formation.pause)
+COASTING = "coasting with the silent vehicles until their failsafe"  # a fleet pause's first part
 ALTITUDE_GAIN_PER_S = 1.5  # vertical P gain: m/s of climb per m of altitude error
 MAX_CLIMB_M_S = 3.0  # PX4's default MPC_Z_VEL_MAX_UP
 VALIDATION_HORIZON_S = 3600.0  # an agent does not know the mission length: one hour covers it
@@ -187,6 +189,16 @@ def hold_command(config: AgentConfig, own: AgentState, control_ns: int) -> np.nd
     return np.zeros(3)
 
 
+def _coast_command(
+    config: AgentConfig, own: AgentState, control_ns: int, coast_body_m_s: Sequence[float]
+) -> np.ndarray:
+    """The coast of a fleet pause: the given body velocity; 2D keeps the hold's altitude loop."""
+    coast = np.asarray(coast_body_m_s, dtype=float)
+    if config.dims == 2:
+        return np.array([coast[0], coast[1], hold_command(config, own, control_ns)[2]])
+    return coast.copy()
+
+
 def _hold_or_zero(config: AgentConfig, own: AgentState, control_ns: int, own_problem: str) -> np.ndarray:
     if own_problem:
         return np.zeros(3)  # nothing to hold the altitude with
@@ -202,6 +214,7 @@ def compute_command(
     *,
     not_alive: Collection[int] = (),
     hold_reason: str = "",
+    coast_body_m_s: Sequence[float] | None = None,
 ) -> ControlOutput:
     """One control tick.
 
@@ -209,6 +222,11 @@ def compute_command(
     control_ns: the instant every state is extrapolated to; t0_ns: the mission epoch (t = 0).
     not_alive: neighbours whose liveliness token is gone (they make the agent hold).
     hold_reason: non-empty = hold on command (the text is reported first).
+    coast_body_m_s: the fleet pause coasts (swarm.formation.pause): a tick that holds for nothing
+    but the fleet pause and stale or lost neighbours flies this velocity (the agent's last command
+    of the law; 2D: horizontal, the altitude loop as in a hold) instead of stopping, as the
+    silent agents' vehicles fly their last setpoint until their failsafe. Not with a safety
+    guard (it could not check the silent neighbours).
     A neighbour that is missing, not alive, whose state is unusable (state_problem) or older
     than config.neighbour_timeout_s makes the agent hold; so does its own state being unusable
     or that old. Never raises on bad data: a degenerate geometry (two agents at one point) or a
@@ -261,8 +279,13 @@ def compute_command(
         phase=phase.phase if phase is not None else 0,
     )
     if reasons:
+        command = _hold_or_zero(config, own, control_ns, own_problem)
+        own_stale = bool(own_problem) or own_age > timeout_s
+        if coast_body_m_s is not None and hold_reason.startswith(FLEET_PAUSE) and not own_stale and config.safety is None:
+            command = _coast_command(config, own, control_ns, coast_body_m_s)
+            reasons.append(COASTING)
         return ControlOutput(
-            command_body_m_s=_hold_or_zero(config, own, control_ns, own_problem),
+            command_body_m_s=command,
             holding=True,
             hold_reason="; ".join(reasons),
             **common,
@@ -447,4 +470,5 @@ def replay_command(
         t0_ns,
         not_alive=report.stale_neighbours,
         hold_reason=commanded if commanded.startswith((COMMANDED_HOLD, FLEET_PAUSE)) else "",
+        coast_body_m_s=report.coast_body_m_s,
     )

@@ -25,7 +25,8 @@ __all__ = ["pause_episodes", "mission_time", "pause_lines"]
 
 
 def pause_episodes(wishes: list[PauseWish], t0_ns: int | None) -> list[dict[str, Any]]:
-    """report.json's "pauses": [{start_s, end_s, duration_s, mission_s, cause, agent, agents}]."""
+    """report.json's "pauses": [{start_s, end_s, duration_s, mission_s, cause, agent, agents,
+    coast_until_s}] (coast_until_s: a pause for silent neighbours coasts until then, None: none)."""
     if t0_ns is None:
         return []
     onsets: dict[tuple[int, int], PauseWish] = {}
@@ -63,6 +64,7 @@ def pause_episodes(wishes: list[PauseWish], t0_ns: int | None) -> list[dict[str,
             "cause": first.cause,
             "agent": first.agent_id,
             "agents": sorted({w.agent_id for w in inside}),
+            "coast_until_s": (first.coast_until_ns - t0_ns) / 1e9 if first.coast_until_ns is not None else None,
         })
         if resume is not None:
             previous = resume
@@ -70,14 +72,18 @@ def pause_episodes(wishes: list[PauseWish], t0_ns: int | None) -> list[dict[str,
 
 
 def mission_time(t_s: np.ndarray, pauses: list[dict[str, Any]]) -> np.ndarray:
-    """The fleet's mission time at the truth's times t_s (seconds since t0)."""
+    """The fleet's mission time at the truth's times t_s (seconds since t0): it runs through a
+    pause's coast (the vehicles fly on) and stands from its end at mission_s."""
     t = np.asarray(t_s, dtype=float)
     m = t.copy()
     for p in pauses:
         start, end, frozen = p["start_s"], p["end_s"], p["mission_s"]
         end = np.inf if end is None else end
+        coast = p.get("coast_until_s")
         during = (t >= start) & (t < end)
         m[during] = frozen
+        if coast is not None:
+            m[during] -= np.maximum(coast - t[during], 0.0)
         if np.isfinite(end):
             after = t >= end
             m[after] = frozen + (t[after] - end)
@@ -90,8 +96,9 @@ def pause_lines(pauses: list[dict[str, Any]] | None) -> list[str]:
     lines = [f"fleet pauses: {len(pauses)}"]
     for p in pauses:
         end = f"{p['end_s']:.3f} s ({p['duration_s']:.3f} s)" if p["end_s"] is not None else "the end"
+        coast = f", coasting to {p['coast_until_s']:.3f} s" if p.get("coast_until_s") is not None else ""
         lines.append(
-            f"  {p['start_s']:.3f} s -> {end}, mission clock at {p['mission_s']:.3f} s:"
+            f"  {p['start_s']:.3f} s -> {end}{coast}, mission clock at {p['mission_s']:.3f} s:"
             f" agent {p['agent']}: {p['cause']} (agents {p['agents']})"
         )
     return lines

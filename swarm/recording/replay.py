@@ -334,6 +334,7 @@ def verify(
             state = decoded[k] = decode(states[k], AgentState)
         return state
 
+    last_law: dict[int, list[float]] = {}  # per agent: its last command of the law (what a coast flies)
     for rec in iter_records(path, lambda t: message_type_for_key(t) is ControlReport):
         try:
             report = decode(rec.data, ControlReport)
@@ -347,6 +348,12 @@ def verify(
         if report.t_s is None:
             verdict.before_start += 1
             continue
+        # A coast (fleet pause) flies the agent's last command of the law: check that it is.
+        coast_differs = report.coast_body_m_s is not None and report.coast_body_m_s != last_law.get(report.agent_id)
+        if not report.holding:
+            last_law[report.agent_id] = list(report.command_body_m_s)
+        elif report.coast_body_m_s is None:
+            last_law.pop(report.agent_id, None)
         where = f"tick seq {report.seq}"
         fleet_of = fleet_of_topic(rec.topic) or "fleet"
         cfg = configs.get(report.agent_id, {}).get(report.config_id)
@@ -399,7 +406,11 @@ def verify(
         hold_differs = bool(out.holding) != bool(report.holding)
         if hold_differs:
             verdict.holding_mismatches += 1
-        if diff > tolerance or hold_differs:
+        if coast_differs:
+            verdict.mismatches += 1
+            if not verdict.first_mismatch:
+                verdict.first_mismatch = f"{where} (t = {report.t_s:.3f} s): coasts with {report.coast_body_m_s}, not the last command of the law"
+        elif diff > tolerance or hold_differs:
             verdict.mismatches += 1
             if not verdict.first_mismatch:
                 verdict.first_mismatch = (
