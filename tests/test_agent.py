@@ -389,17 +389,24 @@ def test_killed_neighbour_makes_its_neighbours_hold_and_the_restart_reconverges(
     n = turned.notes
     kill_ns, restart_ns = n["kill_ns"], n["restart_ns"]
     latencies = {}
+    coast_ends: dict[int, int] = {}
     for i in (1, 2, 4):
         after = [r for r in turned.reports if r.agent_id == i and r.stamp_ns >= kill_ns]
         first = next(r for r in after if r.holding and 3 in r.stale_neighbours)
         latencies[i] = (first.stamp_ns - kill_ns) / 1e9
-        # From then on until the restart: holding, naming agent 3, zero horizontal velocity.
+        # From then on until the restart: holding, naming agent 3; first
+        # coasting on its last command with vehicle 3 until its failsafe (agent 3's last state +
+        # 0.5 s: before the kill + 0.5 s), then zero horizontal velocity.
         span = [r for r in after if first.stamp_ns <= r.stamp_ns < restart_ns]
         assert all(r.holding and 3 in r.stale_neighbours for r in span)
-        assert all(r.command_body_m_s[:2] == [0.0, 0.0] for r in span)
-    print(f"hold latency after SIGKILL: {latencies}")
+        coast = [r for r in span if r.coast_body_m_s is not None]
+        coast_ends[i] = max((r.stamp_ns for r in coast), default=first.stamp_ns)
+        assert coast_ends[i] - kill_ns <= 0.55e9  # (kill_ns: the test's clock, before the signal)
+        assert all(r.command_body_m_s[:2] == r.coast_body_m_s[:2] for r in coast)
+        assert all(r.command_body_m_s[:2] == [0.0, 0.0] for r in span if r.stamp_ns > coast_ends[i])
+    print(f"hold latency after SIGKILL: {latencies}, coasts end {[(e - kill_ns) / 1e9 for e in coast_ends.values()]} s")
     assert max(latencies.values()) < 0.5
-    frames = [f for f in turned.harness.truth() if kill_ns + 0.5e9 <= f.stamp_ns < restart_ns]
+    frames = [f for f in turned.harness.truth() if max(coast_ends.values()) + 0.5e9 <= f.stamp_ns < restart_ns]
     assert frames
     for f in frames:
         for v in f.vehicles:

@@ -255,10 +255,13 @@ def test_podman_kill_of_an_agent_makes_its_neighbours_hold_and_run_mcap_survives
         assert f"neighbour {victim} not alive" in first.hold_reason
         span = [r for r in mine if r.stamp_ns >= first.stamp_ns]
         assert span and all(r.holding and victim in r.stale_neighbours for r in span)
-        assert all(r.command_body_m_s[:2] == [0.0, 0.0] for r in span)
+        # The fleet pause coasts with the victim's vehicle until its failsafe, then holds.
+        coast_end = max((r.stamp_ns for r in span if r.coast_body_m_s is not None), default=first.stamp_ns)
+        assert coast_end - kill_ns <= 0.55 * NS  # (kill_ns: the test's clock, before the signal)
+        assert all(r.command_body_m_s[:2] == [0.0, 0.0] for r in span if r.stamp_ns > coast_end)
         held = [s for s in statuses if s.agent_id == nb and s.stamp_ns >= kill_ns]
         assert any(s.state == "holding" and victim in s.stale_neighbours for s in held), held
-        assert max(_speed(f, nb) for f in truth if f.stamp_ns >= first.stamp_ns + NS // 10) < STILL_M_S
+        assert max(_speed(f, nb) for f in truth if f.stamp_ns >= coast_end + NS // 10) < STILL_M_S
     # The law is local: agent 4 does not neighbour the dead agent and never counts it stale.
     assert all(victim not in r.stale_neighbours for r in controls if r.agent_id in others)
     # The dead agent's vehicle stopped by itself (the plant's offboard-loss failsafe).

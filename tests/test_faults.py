@@ -480,7 +480,13 @@ def test_agent_sigkill_holds_then_rejoins_the_mission(ff: FaultFleet) -> None:
         _report(f"sigkill_neighbour{nb}_hold_s", (first.stamp_ns - kill_ns) / NS)
         assert first.stamp_ns - kill_ns < 0.5 * NS
         assert "neighbour 2 not alive" in first.hold_reason
-        assert max_speed(frames, [nb], first.stamp_ns + NS // 10, restart_ns) < STILL_M_S
+        # The fleet pause first coasts with vehicle 2 until its failsafe (its last state + 0.5 s,
+        # before the kill + 0.5 s), then holds: still from then on.
+        coast_end_ns = max((r.stamp_ns for r in reports if r.agent_id == nb and r.coast_body_m_s is not None),
+                           default=first.stamp_ns)
+        _report(f"sigkill_neighbour{nb}_coast_s", (coast_end_ns - kill_ns) / NS)
+        assert coast_end_ns - kill_ns <= 0.55 * NS  # (kill_ns: the test's clock, before the signal)
+        assert max_speed(frames, [nb], coast_end_ns + NS // 10, restart_ns) < STILL_M_S
     # Agent 4 does not neighbour 2: it never counts 2 as stale (the law is local).
     assert all(2 not in r.stale_neighbours for r in reports if r.agent_id == 4)
     print(f"ground station after the kill:\n{ff.ground_log()[log_mark:][-600:]}")

@@ -429,6 +429,34 @@ def test_replay_verifies_every_command_of_the_stop_run_the_coasts_included(stop_
             assert found and 12 * NS <= int(found[1]) - t0 <= 12 * NS + PERIOD_NS, what
 
 
+def test_real_time_stop_keeps_the_shape_and_comes_back_on_one_clock(tmp_path):
+    """The same acceptance scenario in real time: agent 2 SIGSTOPped at 12 s of wall mission time.
+    Its neighbours see its state stale after neighbour_timeout_s (0.5 s, flying the law on its
+    extrapolated state meanwhile, which is what its vehicle does), when its failsafe comes too.
+    Only load-proof bounds are asserted (a stall of the machine in the window bends anything);
+    the acceptance numbers are printed."""
+    fleet = new_fleet("prs")
+    base = free_port_base(8)
+    out = tmp_path / "rt"
+    proc = subprocess.run(
+        [PY, "-m", "swarm", "run", str(STOP_SCENARIO), "--out", str(out), "--fleet", fleet, "--converge-tol", "0.25",
+         "--agent-port-base", str(base), "--plant-port-base", str(base + 4)],
+        cwd=REPO, capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["pauses"] and any("neighbours [2]" in p["cause"] for p in rep["pauses"]), rep["pauses"]
+    assert all(p["end_s"] is not None and p["end_s"] < 18.0 for p in rep["pauses"]), rep["pauses"]
+    _t0, controls, _truth, _wishes = _read(out / "run.mcap")
+    assert len({rs[-1].mission_t0_ns for rs in controls.values()}) == 1  # one mission clock at the end
+    n = acceptance_numbers(out / "run.mcap", rep, after_s=max(p["end_s"] for p in rep["pauses"]) + 1.0)
+    print(f"acceptance (real time): shape error over [12, 16] s {n['shape_m']:.4f} m, steady state after the"
+          f" resume {n['steady_m']:.5f} m, rotation {n['rate_measured']:.5f} rad/s for {n['rate_expected']:.5f}"
+          f" ({100 * n['rate_error']:.2f} %); pauses {rep['pauses']}")
+    assert n["shape_m"] < 1.0
+    assert n["steady_m"] < 0.5 and n["rate_error"] < 0.1
+
+
 # --- real time: the agent that triggered the pause dies --------------------------------------
 
 

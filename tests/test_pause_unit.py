@@ -256,3 +256,18 @@ def test_a_ground_hold_does_not_coast():
     c = FleetClock(1, T0, P, MARGIN, setpoint_loss_ns=25 * P)
     view = c.step(T0 + 10 * P, "ground hold")
     assert view.paused and not view.coasting(T0 + 10 * P) and view.mission_ns == 10 * P
+
+
+def test_a_paused_message_of_an_older_pause_does_not_move_the_next_one():
+    """Agent 1's last word from agent 3 is a paused message of the first pause (3 fell silent to
+    it before announcing the resume): the second pause still stands where it began."""
+    clocks, inbox = _fleet(3), {}
+    def cut(src, dst, k):
+        return not (src == 3 and dst == 1 and k > 52)
+    for k in range(0, 120):
+        _tick(clocks, k, {1: "ground hold"} if 20 <= k < 50 else {}, deliver=cut, inbox=inbox)
+    last3 = clocks[1].others[3]
+    assert last3.paused and last3.frozen_ns == 20 * P and clocks[1].anchor_ns > T0 + 52 * P
+    running = clocks[1].running_mission_ns(T0 + 120 * P)
+    view = clocks[1].step(T0 + 120 * P, "ground hold")
+    assert view.paused and view.mission_ns == running > 20 * P

@@ -184,7 +184,10 @@ class FleetClock:
         publishes makes them agree: in lockstep every paused agent holds every other paused
         agent's message of the previous tick (agent_proc.pause_sync), so at the resume tick all
         take the same minimum."""
-        standing = [w.frozen_ns for w in self.others.values() if w.paused and w.frozen_ns is not None]
+        standing = [  # of this pause: sent since our last resume (not a paused agent's last word of an older one)
+            w.frozen_ns for w in self.others.values()
+            if w.paused and w.frozen_ns is not None and w.stamp_ns > self.anchor_ns
+        ]
         if not self.paused:
             self.paused = True
             self.frozen_ns = min(self.running_mission_ns(now_ns), earliest_ns, *standing)
