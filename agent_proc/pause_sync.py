@@ -171,7 +171,7 @@ class PauseSync:
         agent flies its own last command of the law until then, and the whole fleet moves as
         the silent vehicles do (a constant velocity each: over the paper square's 0.5 s, a
         similarity of the shape to within the law's curvature), then holds. The mission clock
-        stands from the pause's onset all the same."""
+        runs through the coast and stands from its end (swarm.formation.pause)."""
         commanded = self.commanded_hold
 
         def compute(view: PauseView) -> control.ControlOutput:
