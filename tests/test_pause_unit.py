@@ -3,6 +3,8 @@ their messages as the agents do, with chosen delays and losses."""
 
 from __future__ import annotations
 
+import pytest
+
 from swarm.formation.pause import FleetClock, snap_up
 from swarm.messages import PauseWish, decode, encode
 
@@ -173,7 +175,8 @@ def test_the_report_finds_each_pause_and_ignores_a_resume_announced_alone():
     assert list(m) == [0.5, 1.0, 1.0 + (2.5 - 2.1), 1.0 + (3.0 - 2.1)]
 
 
-def test_an_agent_back_from_a_freeze_resumes_on_the_fleet_clock():
+@pytest.mark.parametrize("back_at", [123, 126])
+def test_an_agent_back_from_a_freeze_resumes_on_the_fleet_clock(back_at):
     """The message order of the lockstep SIGSTOP run that left agent 2 one period off (seen in
     the suite's R3 and reproduced with the plant at --speed max): agent 2 freezes in its tick
     123; 1 and 3 hold for it from 124 (the fleet stands at 124). Back, agent 2 finishes tick 123
@@ -183,7 +186,9 @@ def test_an_agent_back_from_a_freeze_resumes_on_the_fleet_clock():
     2's wish (since 123, cleared after their anchor t0) as the earliest onset, agent 2 did not
     (cleared before its own anchor): the same messages, two minima. Each paused clock's
     message says where it stands, and every clock takes the lowest of those it holds, so all
-    resume on one clock."""
+    resume on one clock. back_at = 126 (seen in a later run, its stale tick after the fleet's
+    onset): its private pause stood at 126 and its private resume made that its floor; the
+    standing times of the fleet's paused clocks take it down to 124 all the same."""
     clocks = _fleet()
     inbox: dict[int, list[PauseWish]] = {}
     held: list[PauseWish] = []  # agent 2's messages while the others cannot hear it
@@ -208,7 +213,7 @@ def test_an_agent_back_from_a_freeze_resumes_on_the_fleet_clock():
             publish(i, k, [j for j in rest if j != i])
     assert all(clocks[i].paused and clocks[i].frozen_ns == 124 * P for i in rest)
     inbox.pop(2, None)  # what the fleet said meanwhile never reached agent 2
-    for k in range(123, 136):  # agent 2 back, alone on its stale view
+    for k in range(back_at, 136):  # agent 2 back, alone on its stale view
         step(2, k, "neighbours [1, 3] stale or lost" if k < 130 else "")
         held.append(decode(encode(clocks[2].message(T0 + k * P, k)), PauseWish))
     assert not clocks[2].paused and clocks[2].anchor_ns == T0 + 135 * P

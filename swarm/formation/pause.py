@@ -180,20 +180,24 @@ class FleetClock:
         above where any other paused clock says it stands (their messages carry it). Clocks can
         see a different earliest onset from the same messages (an agent back from a freeze ran
         a pause of its own on its stale view, resumed alone, and so counts its old wish as over
-        where the others count it in); taking the lowest standing time that any paused clock
-        publishes makes them agree: in lockstep every paused agent holds every other paused
-        agent's message of the previous tick (agent_proc.pause_sync), so at the resume tick all
-        take the same minimum."""
+        where the others count it in, and takes its lone resume for a floor); taking the lowest
+        standing time that any paused clock publishes makes them agree: in lockstep every
+        paused agent holds every other paused agent's message of the previous tick
+        (agent_proc.pause_sync), so at the resume tick all take the same minimum."""
         standing = [  # of this pause: sent since our last resume (not a paused agent's last word of an older one)
             w.frozen_ns for w in self.others.values()
             if w.paused and w.frozen_ns is not None and w.stamp_ns > self.anchor_ns
         ]
         if not self.paused:
             self.paused = True
-            self.frozen_ns = min(self.running_mission_ns(now_ns), earliest_ns, *standing)
+            self.frozen_ns = min(self.running_mission_ns(now_ns), earliest_ns)
         else:
-            self.frozen_ns = min(self.frozen_ns, earliest_ns, *standing)
+            self.frozen_ns = min(self.frozen_ns, earliest_ns)
+        # Not below where our clock last resumed (it never runs back on our own wishes) ...
         self.frozen_ns = max(self.frozen_ns, self.anchor_mission_ns)
+        # ... unless the fleet's paused clocks stand lower: a resume nobody else made (one back
+        # from a freeze resumed alone on its stale view) is no floor for the fleet's.
+        self.frozen_ns = min([self.frozen_ns, *standing])
 
     def _resume_or_wait(self, now_ns: int, resume_ns: int, cause: str, coast_until_ns: int | None = None) -> PauseView:
         if now_ns < resume_ns:
