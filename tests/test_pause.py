@@ -240,7 +240,7 @@ def _lockstep_fleet(procs: Procs, root: Path, duration_s: float) -> str:
     ports = ["--agent-port-base", str(base), "--plant-port-base", str(base + 4)]
     procs.start("plant", [
         PY, "-m", "sitl_plant", "--scenario", str(SCENARIO), "--fleet", fleet, "--gcs-port", "0",
-        "--lockstep", "--speed", "1", "--lockstep-timeout", "30", "--status-interval-s", "0.2", *ports,
+        "--lockstep", "--speed", "max", "--lockstep-timeout", "30", "--status-interval-s", "0.2", *ports,
     ])
     wait_for(lambda: "PLANT_READY" in procs.log("plant"), 30, "the plant")
     procs.start("recorder", [PY, "-m", "swarm", "record", "--lockstep", "--fleet", fleet,
@@ -254,7 +254,10 @@ def _lockstep_fleet(procs: Procs, root: Path, duration_s: float) -> str:
     return fleet
 
 
+@pytest.mark.lockstep
 def test_a_frozen_agent_pauses_the_whole_fleet_on_one_clock_in_lockstep(tmp_path):
+    """At --speed max agent 2 spends more of its wall time in its ticks, so the SIGSTOP lands
+    mid-tick more often (the freeze that left it one period off: swarm.formation.pause._stand)."""
     with Procs(tmp_path) as procs:
         _lockstep_fleet(procs, tmp_path, duration_s=24.0)
         start_sim = _sim_s(procs)

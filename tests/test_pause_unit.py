@@ -192,9 +192,11 @@ def test_an_agent_back_from_a_freeze_resumes_on_the_fleet_clock(back_at):
     clocks = _fleet()
     inbox: dict[int, list[PauseWish]] = {}
     held: list[PauseWish] = []  # agent 2's messages while the others cannot hear it
+    sent: list[PauseWish] = []  # what the recorder gets
 
     def publish(i: int, k: int, to: list[int]) -> None:
         msg = decode(encode(clocks[i].message(T0 + k * P, k)), PauseWish)
+        sent.append(msg)
         for j in to:
             inbox.setdefault(j, []).append(msg)
 
@@ -230,6 +232,12 @@ def test_an_agent_back_from_a_freeze_resumes_on_the_fleet_clock(back_at):
     assert len(set(anchors.values())) == 1, anchors
     assert len({v.mission_ns for v in views.values()}) == 1
     assert not any(v.paused for v in views.values())
+    # The report names the fleet's pause for agent 2, not agent 2's wish from its stale view.
+    from swarm.recording.pause_report import pause_episodes
+
+    (p,) = pause_episodes(sent + held, T0)
+    assert p["agent"] == 1 and p["cause"] == "neighbours [2] stale or lost" and p["start_s"] == 124 * P / 1e9, p
+    assert p["agents"] == [1, 2, 3] and p["end_s"] == 425 * P / 1e9, p
 
 
 def test_a_pause_for_a_silent_neighbour_coasts_until_its_vehicle_fails_safe_then_holds():

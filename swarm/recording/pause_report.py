@@ -15,11 +15,14 @@ Nothing is excluded from the steady state: the pauses are given, not cut out.
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 import numpy as np
 
 from swarm.messages import PauseWish
+
+_NAMED = re.compile(r"neighbours \[([0-9, ]*)\] stale or lost")
 
 __all__ = ["pause_episodes", "mission_time", "pause_lines"]
 
@@ -54,7 +57,14 @@ def pause_episodes(wishes: list[PauseWish], t0_ns: int | None) -> list[dict[str,
             if resume is not None:
                 previous = resume
             continue
-        first = inside[0]
+        # The agent a pause holds for is not its cause: one back from a freeze finishes the tick
+        # it was stopped in and wishes from that stale view (its neighbours not alive in it),
+        # stamped before the fleet held for it. So the cause is the earliest wish of the agents
+        # the fewest others hold for (the frozen one is named by each of its neighbours; it
+        # names them back only once). Its wish still counts among the pause's agents.
+        pairs = {(w.agent_id, n) for w in inside for n in _named(w.cause) if n != w.agent_id}
+        held_for = {w.agent_id: sum(1 for _by, n in pairs if n == w.agent_id) for w in inside}
+        first = min(inside, key=lambda w: (held_for[w.agent_id], w.since_ns, w.agent_id))
         frozen = anchors[resume] if resume is not None else min(w.mission_ns for w in inside)
         out.append({
             "start_s": (first.since_ns - t0_ns) / 1e9,
@@ -69,6 +79,12 @@ def pause_episodes(wishes: list[PauseWish], t0_ns: int | None) -> list[dict[str,
         if resume is not None:
             previous = resume
     return out
+
+
+def _named(cause: str) -> list[int]:
+    """The agents a wish holds for ("neighbours [2, 3] stale or lost", agent_proc.pause_sync)."""
+    found = _NAMED.match(cause)
+    return [int(x) for x in found[1].split(",") if x.strip()] if found else []
 
 
 def mission_time(t_s: np.ndarray, pauses: list[dict[str, Any]]) -> np.ndarray:
