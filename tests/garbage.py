@@ -45,6 +45,7 @@ from swarm.messages import (
     LoopTiming,
     MuComponents,
     NeighbourInput,
+    PauseWish,
     ScalingSine,
     TruthFrame,
     TruthVehicle,
@@ -85,6 +86,8 @@ def example_messages(fleet: str = "f", agent_id: int = 1) -> dict[type, Any]:
         ),
         AgentStatus: AgentStatus(agent_id=agent_id, stamp_ns=1, state="running",
                                  dropped={"AgentState": 2}, config_id=2),
+        PauseWish: PauseWish(agent_id=agent_id, seq=3, stamp_ns=5, t0_ns=1, wishing=True,
+                             cause="ground hold", since_ns=4, mission_ns=3, anchor_ns=1, paused=True),
         AgentConfig: AgentConfig(fleet=fleet, agent_id=agent_id, config_id=2, dims=2,
                                  edges=[edge], gain=5.0,
                                  scaling=ScalingSine(amplitude=0.26667, omega=1.5)),
@@ -317,6 +320,7 @@ def fleet_layout(fleet: str, agent_ids: Iterable[int]) -> dict[str, type]:
         layout[keys.agent_status(fleet, i)] = AgentStatus
         layout[keys.agent_ack(fleet, i)] = CommandAck
         layout[keys.agent_config_active(fleet, i)] = AgentConfig
+        layout[keys.agent_pause(fleet, i)] = PauseWish
     return layout
 
 

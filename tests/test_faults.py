@@ -164,13 +164,15 @@ class Tap:
 
 
 def edge_errors(
-    frames: list[TruthFrame], configs: dict[int, AgentConfig], t0_ns: int
+    frames: list[TruthFrame], configs: dict[int, AgentConfig], t0_ns: int,
+    reports: list[ControlReport] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(stamp ns, max over edges of |e_k|) per truth frame, sorted by time."""
+    """(stamp ns, max over edges of |e_k|) per truth frame, sorted by time; d(t) on the fleet's
+    mission clock (it stands in a fleet pause) when the control reports are given."""
     from harness import edge_list
 
     spec = next(iter(configs.values())).scaling
-    t_s, err = max_edge_errors(frames, edge_list(configs), spec, t0_ns)
+    t_s, err = max_edge_errors(frames, edge_list(configs), spec, t0_ns, reports=reports or ())
     return t0_ns + np.round(t_s * NS).astype(np.int64), err
 
 
@@ -181,9 +183,10 @@ def reconverged_ns(
     since_ns: int,
     tol_m: float = RECONVERGED_TOL_M,
     hold_s: float = RECONVERGED_HOLD_S,
+    reports: list[ControlReport] | None = None,
 ) -> int | None:
     """The first instant after since_ns from which max |e| < tol_m has held for hold_s."""
-    stamps, err = edge_errors([f for f in frames if f.stamp_ns >= since_ns], configs, t0_ns)
+    stamps, err = edge_errors([f for f in frames if f.stamp_ns >= since_ns], configs, t0_ns, reports)
     if stamps.size == 0:
         return None
     bad = np.flatnonzero(err >= tol_m)
@@ -199,7 +202,8 @@ def wait_reconverged(
 ) -> int:
     """Block until the formation has reconverged after since_ns; returns that instant (ns)."""
     found = wait_for(
-        lambda: reconverged_ns(tap.truth(since_ns), configs, t0_ns, since_ns, tol_m),
+        lambda: reconverged_ns(tap.truth(since_ns), configs, t0_ns, since_ns, tol_m,
+                               reports=tap.controls(since_ns=since_ns - NS)),
         timeout_s, what, poll_s=0.25,
     )
     return int(found)  # type: ignore[arg-type]
@@ -287,6 +291,8 @@ def back_in_mission_ns(
 
     A resumed process publishes "running" for a tick or two before it reads its vehicle's
     HOLD heartbeat and goes to "error": only a streak that lasts past the settle time counts.
+    "holding" counts as running: back in the mission, an agent holds with the whole fleet
+    until the fleet pause that its absence caused is over (swarm.formation.pause).
     """
     log = sorted((st for st in h.status_log() if st.agent_id == agent and st.stamp_ns > since_ns),
                  key=lambda st: st.stamp_ns)
@@ -294,7 +300,7 @@ def back_in_mission_ns(
         return None
     first = None
     for st in log:
-        ok = st.state == "running" and st.mission_t0_ns == t0_ns
+        ok = st.state in ("running", "holding") and st.mission_t0_ns == t0_ns
         first = (first or st.stamp_ns) if ok else None
     return first
 
@@ -474,7 +480,13 @@ def test_agent_sigkill_holds_then_rejoins_the_mission(ff: FaultFleet) -> None:
         _report(f"sigkill_neighbour{nb}_hold_s", (first.stamp_ns - kill_ns) / NS)
         assert first.stamp_ns - kill_ns < 0.5 * NS
         assert "neighbour 2 not alive" in first.hold_reason
-        assert max_speed(frames, [nb], first.stamp_ns + NS // 10, restart_ns) < STILL_M_S
+        # The fleet pause first coasts with vehicle 2 until its failsafe (its last state + 0.5 s,
+        # before the kill + 0.5 s), then holds: still from then on.
+        coast_end_ns = max((r.stamp_ns for r in reports if r.agent_id == nb and r.coast_body_m_s is not None),
+                           default=first.stamp_ns)
+        _report(f"sigkill_neighbour{nb}_coast_s", (coast_end_ns - kill_ns) / NS)
+        assert coast_end_ns - kill_ns <= 0.55 * NS  # (kill_ns: the test's clock, before the signal)
+        assert max_speed(frames, [nb], coast_end_ns + NS // 10, restart_ns) < STILL_M_S
     # Agent 4 does not neighbour 2: it never counts 2 as stale (the law is local).
     assert all(2 not in r.stale_neighbours for r in reports if r.agent_id == 4)
     print(f"ground station after the kill:\n{ff.ground_log()[log_mark:][-600:]}")

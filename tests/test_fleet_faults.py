@@ -6,7 +6,8 @@ swarm/<fleet>/events and read back from the MCAP, report.json and the plot.
   `swarm run` refuses what it cannot do before anything starts;
 - lockstep, stop agent 2 at 5 s / cont at 6 s: the fault gates make the instants exact (the
   events' stamps are t0 + 5 s and t0 + 6 s to the nanosecond, agent 2's last tick is the one at
-  5 s, its neighbours hold on the same tick, 5.02 s, and resume within one tick of each other);
+  5 s, its neighbours hold on the same tick, 5.02 s, agent 4 with them on the next for the fleet
+  pause, and all resume on one tick);
 - lockstep, kill agent 2 at 8 s without --respawn: the run goes on to its end, exits 3 and
   names agent 2; the death is recorded at the gate instant;
 - real time, --respawn, kill agent 2 at 8 s: the agent is started again 1 s after its death,
@@ -159,24 +160,23 @@ def test_lockstep_stop_and_cont_happen_at_exact_sim_instants(stop_cont_run: RunR
     for i in (1, 3, 4):
         ticks = {c.stamp_ns - t0 for c in controls if c.agent_id == i}
         assert {5 * NS - PERIOD_NS, 5 * NS, 5 * NS + PERIOD_NS, 6 * NS, 6 * NS + PERIOD_NS} <= ticks, i
-    # Its neighbours (1 and 3; 4 is not one) hold on the very next tick, for the same reason,
-    # and resume on the same tick.
+    # Its neighbours (1 and 3; 4 is not one) hold on the very next tick, for the same reason;
+    # agent 4 holds with them for the fleet pause (it hears their wish of that tick on the next
+    # one), and the whole fleet resumes on one tick (the pause's common resume instant).
     holds: dict[int, int] = {}
+    reasons: dict[int, str] = {}
     resumes: dict[int, int] = {}
     for c in sorted(controls, key=lambda c: c.stamp_ns):
         t = c.stamp_ns - t0
         if t > 5 * NS and c.holding and c.agent_id not in holds:
-            holds[c.agent_id] = t
-            assert "neighbour 2" in c.hold_reason, c.hold_reason
+            holds[c.agent_id], reasons[c.agent_id] = t, c.hold_reason
         if c.agent_id in holds and not c.holding and c.agent_id not in resumes:
             resumes[c.agent_id] = t
     print(f"holds {holds}, resumes {resumes}")
     assert holds.get(1) == holds.get(3) == 5 * NS + PERIOD_NS, holds
-    assert 4 not in holds or holds[4] > 6 * NS
-    # Resuming is the agents' own lockstep logic, not the gate's: a neighbour that starts
-    # publishing again at tick X is seen at X or at X + 1 tick (agent_proc.lockstep_loop waits
-    # only for neighbours that published the tick before), so within one period of each other.
-    assert 6 * NS < resumes[1] and 6 * NS < resumes[3] and abs(resumes[1] - resumes[3]) <= PERIOD_NS, resumes
+    assert all("neighbours [2]" in reasons[i] for i in (1, 3)), reasons
+    assert holds.get(4) == 5 * NS + 2 * PERIOD_NS and reasons[4].startswith("fleet pause"), (holds, reasons)
+    assert 6 * NS < resumes[1] and resumes[1] == resumes[3] == resumes[4], resumes
     # report.json lists the events and the incident; the plot was drawn.
     section = report["faults"]
     assert [(e["t_s"], e["kind"], e["action"]) for e in section["events"]] == [(5.0, "fault", "stop"), (6.0, "fault", "cont")]

@@ -34,6 +34,7 @@ from swarm.messages import (
     DesignRecord,
     FleetCommand,
     FleetEvent,
+    PauseWish,
     TruthFrame,
     decode,
 )
@@ -137,6 +138,7 @@ class RunData:
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     read_state: ReadState = field(default_factory=ReadState)
     warnings: list[str] = field(default_factory=list)
+    pause_wishes: list[PauseWish] = field(default_factory=list)  # the fleet pause (pause_report)
     events: list[FleetEvent] = field(default_factory=list)  # swarm/<fleet>/events, in log order
 
 
@@ -196,6 +198,8 @@ def load_run(path: str | Path) -> RunData:
                     end = cmd.at_ns if cmd.at_ns is not None else cmd.issued_ns  # scheduled: at_ns
                     if run.end_ns is None and end > run.t0_ns:
                         run.end_ns = end
+            elif kind is PauseWish:
+                run.pause_wishes.append(decode(rec.data, PauseWish))
             elif kind is FleetEvent:
                 run.events.append(decode(rec.data, FleetEvent))
             elif kind is AgentStatus:
