@@ -188,7 +188,7 @@ class PauseSync:
 
         view = self._pause_view(control_ns)
         out = compute(view)
-        cause = self._own_cause(out, commanded)
+        cause = self._own_cause(out, commanded, [] if cfg.pause_for_lost else not_alive)
         if cause != self._pause_cause:
             assert self.fleet_clock is not None
             silent = {j: neighbours[j].stamp_ns for j in out.stale_neighbours if j in neighbours}
@@ -206,12 +206,15 @@ class PauseSync:
         return out
 
     @staticmethod
-    def _own_cause(out: control.ControlOutput, commanded: bool) -> str:
-        """This agent's wish from its tick: a ground hold, or stale or lost neighbours."""
+    def _own_cause(out: control.ControlOutput, commanded: bool, local_only: list[int] = ()) -> str:
+        """This agent's wish from its tick: a ground hold, or stale or lost neighbours (not those
+        in local_only: lost neighbours when the scenario re-forms instead, AgentConfig.pause_for_lost;
+        this agent still holds for them, the fleet does not)."""
         if commanded:
             return "ground hold"
-        if out.stale_neighbours:
-            return f"neighbours {out.stale_neighbours} stale or lost"
+        stale = [j for j in out.stale_neighbours if j not in local_only]
+        if stale:
+            return f"neighbours {stale} stale or lost"
         return ""
 
     def _pause_publish(self: Agent, now_ns: int) -> None:

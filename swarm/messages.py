@@ -342,6 +342,10 @@ class AgentConfig(_Msg, kw_only=True):
     max_speed_m_s: Annotated[float, msgspec.Meta(gt=0)] = 20.0
     phases: list[ConfigPhase] = []  # later phases of the mission, by at_s (none: one phase)
     safety: ConfigSafety | None = None  # none: no separation guard, no geofence
+    # A lost neighbour (liveliness gone) pauses the whole fleet (scenario [recovery] "pause", the
+    # default); False with "reform": only its neighbours hold until the ground station re-forms
+    # the survivors (a paused mission clock would never reach the re-formation's switch).
+    pause_for_lost: bool = True
 
 
 class ConfigAck(_Msg, kw_only=True):

@@ -425,3 +425,13 @@ def test_octahedron_survivors_reform_after_agent_3_is_killed_3d(octahedron_run: 
     assert first.agents == [1, 2, 3, 4, 5] and first.added_edges == [[1, 2]]
     assert back.agents == [1, 2, 3, 4, 5, 6] and back.added_edges == [] and len(back.edges) == 12
     assert last.added_edges == [[5, 6]] and len(last.edges) == 9
+
+
+def test_with_reform_a_lost_neighbour_does_not_pause_the_fleet():
+    """With "reform" every agent's share says a lost neighbour makes only its neighbours hold
+    (AgentConfig.pause_for_lost): a fleet-wide pause would stand the mission clock before the
+    re-formation's switch, which then never comes. With "pause" (the default) it pauses all."""
+    for name, want in (("hexagon_reform", False), ("paper_square", True)):
+        sc = load_scenario(bundled(name))
+        configs = make_agent_configs(sc, design_formation(sc), "f", 7)
+        assert {c.pause_for_lost for c in configs.values()} == {want}, name

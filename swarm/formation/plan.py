@@ -114,6 +114,7 @@ def make_agent_configs(
             altitude_m=float(altitude_m[agent_id - 1]),
             phases=phases.get(agent_id, []),
             safety=agent_share(scenario.safety, scenario.initial_positions_m[agent_id - 1]),
+            pause_for_lost=not (scenario.recovery is not None and scenario.recovery.reform),
         )
         for agent_id, edges in shares.items()
     }
