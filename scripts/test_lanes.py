@@ -3,14 +3,16 @@
 - real-time 1, real-time 2: the slow multi-process tests that run on wall time, split by file so
   that each lane takes about half of their time (REAL_TIME_2 below; the durations printed at the
   end of each lane are the ones to rebalance by). Both run at normal priority.
+- real-time 2 ends with the fast tests (`not slow`).
 - lockstep: the tests marked `lockstep` (their processes run in lockstep simulated time at
-  `--speed max`: load can only slow them, not change what they assert), then the fast tests
-  (`not slow`). The lockstep session runs under `nice`, so the real-time lanes get the cores
-  first when both want them; the fast session runs at normal priority.
+  `--speed max`: load can only slow them, not change what they assert), under `nice`, so the
+  real-time lanes get the cores first when both want them; then the container runs
+  (tests/test_compose.py, real time, at normal priority), whose preparation runs in the
+  background from the start.
 
 The first lane prints as it goes; the others print when they are done. Each lane has its own
---basetemp and its own Zenoh scouting group. The exit code is non-zero when any lane failed, and the summary names it (the tests' files
-are then kept, under the --basetemp root it prints)."""
+--basetemp and its own Zenoh scouting group. The exit code is non-zero when any lane failed, and
+the summary names it (the tests' files are then kept, under the --basetemp root it prints)."""
 
 from __future__ import annotations
 
@@ -29,9 +31,9 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 from swarm.net.session import SCOUTING_ENV  # noqa: E402
 
-# The second real-time lane, by file (R5 of 2026-12-22: ~400 s of the ~930 s of real-time tests).
+# The second real-time lane, by file (2026-12-22: S5's durations; the rest of the real-time
+# tests are the first lane's).
 REAL_TIME_2 = [
-    "tests/test_compose.py",
     "tests/test_multihost.py",
     "tests/test_netns.py",
     "tests/test_router_stall.py",
@@ -41,7 +43,15 @@ REAL_TIME_2 = [
     "tests/test_progress.py",
     "tests/test_fault_injection.py",
     "tests/test_ground_fleet.py",
+    "tests/test_live_garbage.py",
+    "tests/test_bench_smoke.py",
 ]
+# The container runs come last in the lockstep lane, once the lockstep tests are done: in
+# 2026-12-22's rehearsals S1-S5 they failed each time they ran beside the lockstep tests on a
+# loaded machine (the plant's truth stalled through half the window, a vehicle left OFFBOARD in
+# its container). Their preparation (podman, images: ~3 minutes on a fresh machine) runs in
+# the background from the start, under nice.
+COMPOSE = "tests/test_compose.py"
 NICE = 10
 
 
@@ -49,6 +59,7 @@ NICE = 10
 class Step:
     args: list[str]
     nice: bool = False
+    after_prepare: bool = False  # wait for the background compose preparation first
 
 
 @dataclass
@@ -64,13 +75,16 @@ class Lane:
 
 
 def lanes() -> list[Lane]:
-    ignore = [f"--ignore={path}" for path in REAL_TIME_2]
+    ignore = [f"--ignore={path}" for path in [*REAL_TIME_2, COMPOSE]]
     return [
         Lane("real-time 1", [Step(["-m", "slow and not lockstep", "--durations=40", *ignore])], live=True),
-        Lane("real-time 2", [Step(["-m", "slow and not lockstep", "--durations=20", *REAL_TIME_2])]),
+        Lane("real-time 2", [
+            Step(["-m", "slow and not lockstep", "--durations=20", *REAL_TIME_2]),
+            Step(["-m", "not slow", "--durations=10"]),
+        ]),
         Lane("lockstep", [
             Step(["-m", "slow and lockstep", "--durations=20"], nice=True),
-            Step(["-m", "not slow", "--durations=10"]),
+            Step(["-m", "slow", "--durations=5", COMPOSE], after_prepare=True),
         ]),
     ]
 
@@ -82,7 +96,14 @@ def _script(lane: Lane, base: Path) -> str:
     processes (swarm.process.start passes a niced parent's niceness on to the autogroups of the
     children it starts)."""
     lines = ["rc=0"]
+    if any(step.after_prepare for step in lane.steps):
+        prepare = ["nice", "-n", str(NICE), sys.executable, str(REPO / "scripts" / "compose_test.py"),
+                   "--prepare", "--out", str(base / "compose-prepare")]
+        lines.append(f"{shlex.join(prepare)} > {shlex.quote(str(base / 'compose-prepare.log'))} 2>&1 & prepare=$!")
     for i, step in enumerate(lane.steps):
+        if step.after_prepare:
+            log = base / "compose-prepare.log"
+            lines.append(f'wait $prepare; echo "lane {lane.slug}: compose preparation exit $? (log: {log})"')
         argv = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
                 f"--basetemp={base / f'{lane.slug}-{i}'}", *step.args]
         if step.nice:
