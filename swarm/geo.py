@@ -34,6 +34,7 @@ __all__ = [
     "ned_to_geodetic",
     "geodetic_to_ned",
     "geodetic_difference_ned",
+    "difference_ned_m",
 ]
 
 WGS84_A_M = 6378137.0
@@ -61,6 +62,26 @@ def ned_scales(lat_deg: float | np.ndarray, alt_m: float | np.ndarray = 0.0) -> 
     return north_m_per_deg, east_m_per_deg
 
 
+def _scales_float(lat_deg: float, alt_m: float) -> tuple[float, float]:
+    # ned_scales for one point in plain floats (an agent's per-message and per-tick path): the
+    # same operations in the same order, so the same numbers (tests/test_plant_geo.py).
+    lat_rad = math.radians(lat_deg)
+    s = math.sin(lat_rad)
+    w = math.sqrt(1.0 - _E2 * s * s)
+    meridian_m = WGS84_A_M * (1.0 - _E2) / (w * w * w)
+    prime_vertical_m = WGS84_A_M / w
+    return (
+        (meridian_m + alt_m) * (math.pi / 180.0),
+        (prime_vertical_m + alt_m) * math.cos(lat_rad) * (math.pi / 180.0),
+    )
+
+
+def _wrap_lon_float(lon_deg: float) -> float:
+    if lon_deg < -180.0 or lon_deg >= 180.0:
+        return (lon_deg + 180.0) % 360.0 - 180.0
+    return lon_deg
+
+
 def _wrap_lon_deg(lon_deg: np.ndarray) -> np.ndarray:
     # Only wraps values outside [-180, 180): leaves ordinary longitudes bit-identical.
     lon = np.asarray(lon_deg, dtype=float)
@@ -76,6 +97,15 @@ def _scalar_or_array(x: np.ndarray) -> float | np.ndarray:
 
 def ned_to_geodetic(origin: Geodetic, ned_m: ArrayLike) -> Geodetic:
     """Geodetic coordinates of NED offsets (shape (3,) or (..., 3), metres) from origin."""
+    if isinstance(ned_m, tuple | list) and len(ned_m) == 3 and isinstance(origin.lat_deg, float):
+        # One point (the agent's every telemetry message): plain floats, the same numbers.
+        k_n, k_e = _scales_float(origin.lat_deg, origin.alt_m)
+        n, e, d = (float(x) for x in ned_m)
+        return Geodetic(
+            float(origin.lat_deg + n / k_n),
+            float(_wrap_lon_float(origin.lon_deg + e / k_e)),
+            float(origin.alt_m - d),
+        )
     ned = np.asarray(ned_m, dtype=float)
     if ned.shape[-1:] != (3,):
         raise ValueError(f"ned_m must have a last dimension of 3, got shape {ned.shape}")
@@ -119,3 +149,12 @@ def geodetic_difference_ned(
     dalt = a_alt - b_alt
     dlat, dlon, dalt, k_n, k_e = np.broadcast_arrays(dlat, dlon, dalt, k_n, k_e)
     return np.stack([dlat * k_n, dlon * k_e, -dalt], axis=-1)
+
+
+def difference_ned_m(a: Geodetic, b: Geodetic) -> tuple[float, float, float]:
+    """geodetic_difference_ned(a, b) of two single points (midpoint reference) in plain floats:
+    the same numbers, bit for bit, at a tenth of the cost (an agent's control tick)."""
+    a_lat, a_lon, a_alt = float(a.lat_deg), float(a.lon_deg), float(a.alt_m)
+    b_lat, b_lon, b_alt = float(b.lat_deg), float(b.lon_deg), float(b.alt_m)
+    k_n, k_e = _scales_float((a_lat + b_lat) * 0.5, (a_alt + b_alt) * 0.5)
+    return (a_lat - b_lat) * k_n, _wrap_lon_float(a_lon - b_lon) * k_e, -(a_alt - b_alt)

@@ -126,14 +126,30 @@ def relative_ned_m(
     tail: AgentState, head: AgentState, control_ns: int, extrapolate: bool = True
 ) -> np.ndarray:
     """z = p_tail - p_head in NED (3,), both extrapolated to control_ns with their velocities."""
-    z = np.asarray(geo.geodetic_difference_ned(_geodetic(tail), _geodetic(head)), dtype=float)
-    if extrapolate:
-        z = (
-            z
-            + np.asarray(tail.velocity_ned_m_s, dtype=float) * extrapolated_age_s(tail, control_ns)
-            - np.asarray(head.velocity_ned_m_s, dtype=float) * extrapolated_age_s(head, control_ns)
-        )
-    return z
+    return np.array(_relative_ned(tail, head, control_ns, extrapolate))
+
+
+def _relative_ned(
+    tail: AgentState, head: AgentState, control_ns: int, extrapolate: bool
+) -> tuple[float, float, float]:
+    # relative_ned_m in plain floats (numpy on 3-vectors costs ~10x more per tick), the same
+    # operations in the same order: z + v_tail * age_tail - v_head * age_head.
+    z = geo.difference_ned_m(_geodetic(tail), _geodetic(head))
+    if not extrapolate:
+        return z
+    age_t, age_h = extrapolated_age_s(tail, control_ns), extrapolated_age_s(head, control_ns)
+    vt, vh = tail.velocity_ned_m_s, head.velocity_ned_m_s
+    return (
+        z[0] + float(vt[0]) * age_t - float(vh[0]) * age_h,
+        z[1] + float(vt[1]) * age_t - float(vh[1]) * age_h,
+        z[2] + float(vt[2]) * age_t - float(vh[2]) * age_h,
+    )
+
+
+def _body_from_ned(v: tuple[float, float, float], c: float, s: float, dims: int) -> tuple[float, ...]:
+    # body_from_ned of one vector in plain floats (c, s: cos and sin of the yaw), first dims axes.
+    body = (c * v[0] + s * v[1], -s * v[0] + c * v[1], v[2])
+    return body[:dims]
 
 
 def state_problem(state: AgentState) -> str:
@@ -170,7 +186,7 @@ def altitude_command_down_m_s(config: AgentConfig, own: AgentState, control_ns: 
     if config.extrapolate:
         down_m += own.velocity_ned_m_s[2] * extrapolated_age_s(own, control_ns)
     error_m = down_m - (-config.altitude_m)  # > 0: below the target altitude
-    return float(np.clip(-ALTITUDE_GAIN_PER_S * error_m, -MAX_CLIMB_M_S, MAX_CLIMB_M_S))
+    return float(min(max(-ALTITUDE_GAIN_PER_S * error_m, -MAX_CLIMB_M_S), MAX_CLIMB_M_S))
 
 
 def takeoff_command(config: AgentConfig, own: AgentState, control_ns: int) -> np.ndarray:
@@ -272,21 +288,20 @@ def compute_command(
     at_ns = control_ns + lead_ns
     t_law = t_s + lead_ns / 1e9
     dims = config.dims
-    deg = len(share)
-    z_body = np.empty((deg, dims))
-    role = np.empty(deg)
-    for row, e in enumerate(share):
+    c, s = math.cos(own.yaw_rad), math.sin(own.yaw_rad)
+    z_body: list[tuple[float, ...]] = []
+    role: list[float] = []
+    for e in share:
         tail = own if e.tail == me else neighbours[e.tail]
         head = own if e.head == me else neighbours[e.head]
-        z_ned = relative_ned_m(tail, head, at_ns, config.extrapolate)
-        z_body[row] = body_from_ned(z_ned, own.yaw_rad)[:dims]
-        role[row] = law.TAIL if e.tail == me else law.HEAD
+        z_body.append(_body_from_ned(_relative_ned(tail, head, at_ns, config.extrapolate), c, s, dims))
+        role.append(law.TAIL if e.tail == me else law.HEAD)
     try:
         d, mu = phase_law.law_terms(config, phase, t_law)
         gain = config.gain if phase is None else phase.gain
-        u = law.agent_velocity(z_body, role, d, mu, gain)
-        if not np.all(np.isfinite(u)):
-            raise DesignError(f"non-finite velocity {u.tolist()}")
+        u = law.agent_velocity_floats(z_body, role, d, mu, gain)
+        if not all(math.isfinite(x) for x in u):
+            raise DesignError(f"non-finite velocity {list(u)}")
     except (DesignError, np.linalg.LinAlgError) as exc:
         return ControlOutput(
             command_body_m_s=hold_command(config, own, control_ns),
@@ -294,27 +309,27 @@ def compute_command(
             hold_reason=f"law: {exc}",
             **common,
         )
-    measured = np.linalg.norm(z_body, axis=1)
+    measured = [law.norm(z) for z in z_body]
     edges = [
         EdgeReport(
             edge=e.edge,
             neighbour=e.head if e.tail == me else e.tail,
             role="tail" if e.tail == me else "head",
-            z_body_m=[float(x) for x in z_body[row]],
-            measured_m=float(measured[row]),
+            z_body_m=list(z_body[row]),
+            measured_m=measured[row],
             desired_m=float(d[row]),
             error_m=float(measured[row] - d[row]),
             mu=float(mu[row]),
         )
         for row, e in enumerate(share)
     ]
-    speed = float(np.linalg.norm(u))
+    speed = law.norm(u)
     clipped = speed > config.max_speed_m_s
-    u_cmd = u * (config.max_speed_m_s / speed) if clipped else u
+    u_cmd = [x * (config.max_speed_m_s / speed) for x in u] if clipped else u
     if dims == 2:
         command = np.array([u_cmd[0], u_cmd[1], altitude_command_down_m_s(config, own, at_ns)])
     else:
-        command = np.asarray(u_cmd, dtype=float)
+        command = np.array(u_cmd, dtype=float)
     if config.safety is not None and (guard := _guard(config, own, neighbours, control_ns, phase, command)):
         return ControlOutput(
             command_body_m_s=hold_command(config, own, control_ns),
@@ -327,7 +342,7 @@ def compute_command(
         command_body_m_s=command,
         edges=edges,
         clipped=clipped,
-        law_body_m_s=np.asarray(u, dtype=float),
+        law_body_m_s=np.array(u, dtype=float),
         **common,
     )
 

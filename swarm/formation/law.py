@@ -10,11 +10,23 @@ is the only implementation; agents, the one-process simulator and replay all cal
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+
 import numpy as np
 
 from swarm.errors import DesignError
 
-__all__ = ["agent_velocity", "formation_velocities", "edge_errors", "mu_at", "TAIL", "HEAD"]
+__all__ = [
+    "agent_velocity",
+    "agent_velocity_floats",
+    "formation_velocities",
+    "edge_errors",
+    "mu_at",
+    "norm",
+    "TAIL",
+    "HEAD",
+]
 
 TAIL = 1.0
 HEAD = -1.0
@@ -39,13 +51,40 @@ def agent_velocity(
     z = np.asarray(z, dtype=float)
     if z.ndim != 2:
         raise DesignError(f"z must be (deg, m), got shape {z.shape}")
-    norm = np.linalg.norm(z, axis=1)
-    if np.any(norm <= 0.0):
-        raise DesignError("two agents coincide: a relative vector has zero length")
-    zhat = z / norm[:, None]
-    e = norm - np.asarray(d, dtype=float)
-    coeff = -gain * np.asarray(role_sign, dtype=float) * e + np.asarray(mu, dtype=float)
-    return coeff @ zhat
+    if z.shape[0] == 0:
+        return np.zeros(z.shape[1])
+    signs, ds, mus = (np.asarray(v, dtype=float).tolist() for v in (role_sign, d, mu))
+    return np.array(agent_velocity_floats(z.tolist(), signs, ds, mus, float(gain)), dtype=float)
+
+
+def norm(v: Sequence[float]) -> float:
+    """Euclidean length of a short vector in plain floats."""
+    total = 0.0
+    for x in v:
+        total += x * x
+    return math.sqrt(total)
+
+
+def agent_velocity_floats(
+    z: Sequence[Sequence[float]],
+    role_sign: Sequence[float],
+    d: Sequence[float],
+    mu: Sequence[float],
+    gain: float,
+) -> tuple[float, ...]:
+    """agent_velocity in plain floats (its implementation: an agent has 2-6 edges of 2-3
+    components, where numpy's per-call overhead is most of the cost). Same arguments as lists
+    (z: one row per edge), the velocity as a tuple."""
+    dims = len(z[0]) if len(z) else 0
+    u = [0.0] * dims
+    for zk, sign, dk, muk in zip(z, role_sign, d, mu, strict=True):
+        length = norm(zk)
+        if length <= 0.0:
+            raise DesignError("two agents coincide: a relative vector has zero length")
+        coeff = -gain * sign * (length - dk) + muk
+        for j in range(dims):
+            u[j] += coeff * (zk[j] / length)
+    return tuple(u)
 
 
 def edge_errors(p: np.ndarray, edges: np.ndarray, d: np.ndarray) -> np.ndarray:

@@ -109,27 +109,24 @@ def _morph_terms(phase: ConfigPhase, dims: int, t_s: float) -> tuple[np.ndarray,
 
 def law_terms(
     config: AgentConfig, phase: ConfigPhase | None, t_s: float
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[list[float], list[float]]:
     """(d_k(t), mu_k(t)) of this agent's edges in `phase` (phase_edges order) at mission time t_s."""
     if phase is None:
         s = float(scaling.s_of_t(config.scaling, t_s))
         ds = float(scaling.ds_of_t(config.scaling, t_s))
         f_rot = scaling.rotation_factor(config.scaling, t_s, config.scale_compensated_rotation)
-        d = np.array([(1.0 + s) * e.d_star_m for e in config.edges])
-        mu = np.array(
-            [float(law.mu_at(e.mu.translation, e.mu.rotation, e.mu.scaling, ds, f_rot)) for e in config.edges]
-        )
+        d = [(1.0 + s) * e.d_star_m for e in config.edges]
+        mu = [float(law.mu_at(e.mu.translation, e.mu.rotation, e.mu.scaling, ds, f_rot)) for e in config.edges]
         return d, mu
     if phase.morph_s > 0.0 and t_s < phase.at_s + phase.morph_s:
-        return _morph_terms(phase, config.dims, t_s)
+        d_morph, mu_morph = _morph_terms(phase, config.dims, t_s)
+        return d_morph.tolist(), mu_morph.tolist()
     local = t_s - phase.scaling_origin_s
     scale = phase.scale_base * float(scaling.scale_of_t(phase.scaling, local))
     ds = phase.scale_base * float(scaling.ds_of_t(phase.scaling, local))
     f_rot = scale if config.scale_compensated_rotation else 1.0
-    d = np.array([scale * e.d_star_m for e in phase.edges])
-    mu = np.array(
-        [float(law.mu_at(e.mu.translation, e.mu.rotation, e.mu.scaling, ds, f_rot)) for e in phase.edges]
-    )
+    d = [scale * e.d_star_m for e in phase.edges]
+    mu = [float(law.mu_at(e.mu.translation, e.mu.rotation, e.mu.scaling, ds, f_rot)) for e in phase.edges]
     return d, mu
 
 

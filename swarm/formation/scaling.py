@@ -24,6 +24,8 @@ __all__ = ["s_of_t", "ds_of_t", "scale_of_t", "rotation_factor", "validate", "mi
 
 def s_of_t(spec: ScalingSpec, t: float | np.ndarray) -> float | np.ndarray:
     """s(t) (dimensionless). Before t = 0 the signal is held at s(0)."""
+    if isinstance(t, float | int):
+        return _s_float(spec, max(float(t), 0.0))
     t = np.maximum(t, 0.0)
     match spec:
         case ScalingNone():
@@ -41,6 +43,8 @@ def s_of_t(spec: ScalingSpec, t: float | np.ndarray) -> float | np.ndarray:
 
 def ds_of_t(spec: ScalingSpec, t: float | np.ndarray) -> float | np.ndarray:
     """s'(t) in 1/s (zero before t = 0)."""
+    if isinstance(t, float | int):
+        return _ds_float(spec, float(t)) if t >= 0.0 else 0.0
     t_arr = np.asarray(t, dtype=float)
     active = t_arr >= 0.0
     tc = np.maximum(t_arr, 0.0)
@@ -60,6 +64,41 @@ def ds_of_t(spec: ScalingSpec, t: float | np.ndarray) -> float | np.ndarray:
             raise ScalingError(f"unknown scaling signal {spec!r}")
     out = np.where(active, out, 0.0)
     return float(out) if np.ndim(out) == 0 else out
+
+
+# One instant in plain floats (an agent's control tick): the same operations in the same order
+# as the array versions above, so the same numbers (tests/test_scaling.py).
+
+
+def _s_float(spec: ScalingSpec, t: float) -> float:
+    match spec:
+        case ScalingNone():
+            return t * 0.0
+        case ScalingConstantRate(rate=rate):
+            return rate * t
+        case ScalingSine(amplitude=a, omega=w):
+            return a * math.sin(w * t)
+        case ScalingRamp():
+            tau = min(max((t - spec.start_s) / spec.duration_s, 0.0), 1.0)
+            h = tau * tau * (3.0 - 2.0 * tau)
+            return (spec.scale_from - 1.0) + (spec.scale_to - spec.scale_from) * h
+    raise ScalingError(f"unknown scaling signal {spec!r}")
+
+
+def _ds_float(spec: ScalingSpec, tc: float) -> float:
+    match spec:
+        case ScalingNone():
+            return tc * 0.0
+        case ScalingConstantRate(rate=rate):
+            return tc * 0.0 + rate
+        case ScalingSine(amplitude=a, omega=w):
+            return a * w * math.cos(w * tc)
+        case ScalingRamp():
+            tau = (tc - spec.start_s) / spec.duration_s
+            if not 0.0 < tau < 1.0:
+                return 0.0
+            return (spec.scale_to - spec.scale_from) * (6.0 * tau * (1.0 - tau) / spec.duration_s)
+    raise ScalingError(f"unknown scaling signal {spec!r}")
 
 
 def scale_of_t(spec: ScalingSpec, t: float | np.ndarray) -> float | np.ndarray:
