@@ -1,14 +1,21 @@
-"""What an agent process costs (issue 14): the plain-float paths of the per-tick and per-message
-work give the numbers of the numpy paths they replace."""
+"""What an agent process costs (issue 14): the plain-float and codec fast paths of the per-tick
+and per-message work give the numbers and bytes of the numpy and pymavlink paths they replace."""
 
 from __future__ import annotations
 
-import numpy as np
-import pytest
+import os
 
-from swarm import geo
-from swarm.formation import law, scaling
-from swarm.messages import ScalingConstantRate, ScalingNone, ScalingRamp, ScalingSine
+os.environ.setdefault("MAVLINK20", "1")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from swarm import geo  # noqa: E402
+from swarm.formation import law, scaling  # noqa: E402
+from swarm.mavlink import udp  # noqa: E402
+from swarm.mavlink.commands import send_velocity_target  # noqa: E402
+from swarm.messages import ScalingConstantRate, ScalingNone, ScalingRamp, ScalingSine  # noqa: E402
 
 
 def _points(rng: np.random.Generator, n: int) -> list[geo.Geodetic]:
@@ -71,3 +78,73 @@ def test_agent_velocity_floats_is_the_vectorized_law_to_rounding():
         assert np.max(np.abs(np.array(got) - want)) <= 1e-15 * np.sum(np.abs(coeff))
         assert law.agent_velocity(z, role, d, mu, 5.0).tolist() == list(got)
 
+
+class _Sink:
+    def __init__(self) -> None:
+        self.frames: list[bytes] = []
+
+    def write(self, buf: bytes) -> None:
+        self.frames.append(bytes(buf))
+
+
+def _mav(seq: int) -> mavlink.MAVLink:
+    mav = mavlink.MAVLink(_Sink(), srcSystem=245, srcComponent=191)
+    mav.seq = seq
+    return mav
+
+
+def test_unsigned_setpoint_is_the_frame_pymavlink_packs():
+    for seq, velocity, boot_ms in [(0, (1.5, -0.25, 0.125), 0), (255, (0.0, 0.0, 0.0), 123456), (17, (-3.0, 2.0, -1e-3), 7)]:
+        fast, slow = _mav(seq), _mav(seq)
+        send_velocity_target(fast, 3, 1, velocity, frame=8, type_mask=1479, time_boot_ms=boot_ms)
+        slow.set_position_target_local_ned_send(boot_ms, 3, 1, 8, 1479, 0.0, 0.0, 0.0, *velocity, 0.0, 0.0, 0.0, 0.0, 0.0)
+        assert fast.file.frames == slow.file.frames
+        assert (fast.seq, fast.total_packets_sent, fast.total_bytes_sent) == (
+            slow.seq, slow.total_packets_sent, slow.total_bytes_sent
+        )
+
+
+def test_signed_setpoint_goes_through_pymavlink():
+    mav = _mav(0)
+    mav.signing.secret_key = bytes(range(32))
+    mav.signing.sign_outgoing = True
+    send_velocity_target(mav, 3, 1, (1.0, 0.0, 0.0))
+    frame = mav.file.frames[0]
+    assert frame[2] & mavlink.MAVLINK_IFLAG_SIGNED and len(frame) == 12 + frame[1] + 13
+
+
+def test_telemetry_datagram_decodes_as_pymavlink_decodes_it():
+    enc = mavlink.MAVLink(None, srcSystem=2, srcComponent=1)
+    msgs = [
+        enc.local_position_ned_encode(1234, 1.5, -2.25, -10.0, 0.5, 0.0, -0.125),
+        enc.global_position_int_encode(1234, 473977418, 85455939, 498000, 10000, 12, -3, 0, 9000),
+        enc.attitude_encode(1234, 0.0, 0.0, -2.5, 0.0, 0.0, 0.25),
+    ]
+    data = b"".join(m.pack(enc) for m in msgs)
+    fast = udp.parse_telemetry(data)
+    assert fast is not None and [m.get_type() for m in fast] == [m.get_type() for m in msgs]
+    assert all(m.get_srcSystem() == 2 and m.get_srcComponent() == 1 for m in fast)
+    parsed = mavlink.MAVLink(None).parse_buffer(data)
+    for got, want in zip(fast, parsed, strict=True):
+        for name in want.get_fieldnames():
+            assert getattr(got, name) == getattr(want, name), name
+    # anything else is left to pymavlink: another message, a bad CRC, garbage
+    heartbeat = enc.heartbeat_encode(2, 12, 1, 0, 4).pack(enc)
+    assert udp.parse_telemetry(data + heartbeat) is None
+    assert udp.parse_telemetry(data[:-1] + bytes([data[-1] ^ 0xFF])) is None
+    assert udp.parse_telemetry(b"\x00" + data) is None
+
+
+def test_the_agent_process_loads_neither_mavutil_nor_a_mavlink_1_dialect():
+    import subprocess
+    import sys
+
+    code = (
+        "from agent_proc import set_agent_environment; set_agent_environment()\n"
+        "import sys, agent_proc.__main__, agent_proc.process\n"
+        "print(sorted(m for m in sys.modules if m == 'pymavlink.mavutil' or m.startswith('pymavlink.dialects.')))\n"
+    )
+    # as the launcher starts it: not with the MAVLINK_DIALECT=all that importing mavutil put here
+    env = {k: v for k, v in os.environ.items() if k not in ("MAVLINK_DIALECT", "MAVLINK20")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env).stdout
+    assert out.strip() == "['pymavlink.dialects.v20', 'pymavlink.dialects.v20.common']"

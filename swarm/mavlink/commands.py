@@ -15,6 +15,7 @@ from typing import Any
 
 from swarm import geo
 from swarm.errors import VehicleError
+from swarm.mavlink import codec
 from swarm.mavlink.autopilot import Autopilot
 from swarm.mavlink.conventions import (
     CMD_COMPONENT_ARM_DISARM,
@@ -43,6 +44,9 @@ _IN_PROGRESS = MAV_RESULT["IN_PROGRESS"]
 _MSG_ID_HOME_POSITION = 242
 
 
+_SETPOINT = codec.spec("SET_POSITION_TARGET_LOCAL_NED")
+
+
 def send_velocity_target(
     mav: Any,
     target_system: int,
@@ -55,26 +59,44 @@ def send_velocity_target(
     yaw_rate_rad_s: float = 0.0,
     time_boot_ms: int = 0,
 ) -> None:
-    """One SET_POSITION_TARGET_LOCAL_NED velocity setpoint through a pymavlink MAVLink object."""
+    """One SET_POSITION_TARGET_LOCAL_NED velocity setpoint through a pymavlink MAVLink object.
+
+    Unsigned, the frame is packed by swarm.mavlink.codec (byte for byte what pymavlink packs,
+    tests/test_commands.py, at a third of the cost: the agent sends one per control tick) and
+    written as pymavlink's send() writes it, with its sequence number. Signed, pymavlink packs
+    it (its signing state numbers every signed frame)."""
     vx, vy, vz = (float(v) for v in velocity_m_s)
-    mav.set_position_target_local_ned_send(
-        time_boot_ms,
-        target_system,
-        target_component,
-        frame,
-        type_mask,
-        0.0,
-        0.0,
-        0.0,
-        vx,
-        vy,
-        vz,
-        0.0,
-        0.0,
-        0.0,
-        yaw_rad,
-        yaw_rate_rad_s,
+    if mav.signing.sign_outgoing:
+        mav.set_position_target_local_ned_send(
+            time_boot_ms,
+            target_system,
+            target_component,
+            frame,
+            type_mask,
+            0.0,
+            0.0,
+            0.0,
+            vx,
+            vy,
+            vz,
+            0.0,
+            0.0,
+            0.0,
+            yaw_rad,
+            yaw_rate_rad_s,
+        )
+        return
+    payload = _SETPOINT.struct.pack(
+        time_boot_ms, 0.0, 0.0, 0.0, vx, vy, vz, 0.0, 0.0, 0.0, float(yaw_rad), float(yaw_rate_rad_s),
+        type_mask, target_system, target_component, frame,
     )
+    packer = codec.Packer(mav.srcSystem, mav.srcComponent)
+    packer.seq = mav.seq
+    buf = packer.frame(_SETPOINT.id, _SETPOINT.crc_extra, payload)
+    mav.file.write(buf)
+    mav.seq = packer.seq
+    mav.total_packets_sent += 1
+    mav.total_bytes_sent += len(buf)
 
 
 class VehicleCommands:

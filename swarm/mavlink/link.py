@@ -44,8 +44,6 @@ from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported: signing needs MAVLink 2
 
-from pymavlink import mavutil  # noqa: E402
-
 from swarm import geo  # noqa: E402
 from swarm.clock import Clock, WallClock  # noqa: E402
 from swarm.errors import VehicleError  # noqa: E402
@@ -53,12 +51,27 @@ from swarm.mavlink.autopilot import Autopilot, autopilot_named, autopilot_of_hea
 from swarm.mavlink.commands import VehicleCommands  # noqa: E402
 from swarm.mavlink.conventions import parse_out  # noqa: E402
 from swarm.mavlink.timesync import BootClockMap, OriginEstimate  # noqa: E402
-from swarm.mavlink.udp import FixedDestination, UdpEndpoint, check_port_free  # noqa: E402
+from swarm.mavlink.udp import (  # noqa: E402
+    UDP_SCHEMES,
+    FixedDestination,
+    UdpConnection,
+    UdpEndpoint,
+    check_port_free,
+    dialect,
+)
 
 __all__ = ["VehicleState", "VehicleLink", "LinkStats"]
 
 _log = logging.getLogger(__name__)
-mavlink = mavutil.mavlink
+mavlink = dialect()  # the one pymavlink's mavutil would load (UDP links never import mavutil)
+
+
+def _open_connection(connection: str, source_system: int, source_component: int) -> Any:
+    if connection.partition(":")[0] in UDP_SCHEMES:
+        return UdpConnection(connection, source_system=source_system, source_component=source_component)
+    from pymavlink import mavutil  # serial, TCP, ...: pymavlink's own connections
+
+    return mavutil.mavlink_connection(connection, source_system=source_system, source_component=source_component)
 
 
 @dataclass(frozen=True)
@@ -210,16 +223,12 @@ class VehicleLink(VehicleCommands):
             return self
         check_port_free(self.connection, self.name)
         try:
-            conn = mavutil.mavlink_connection(
-                self.connection,
-                source_system=self.source_system,
-                source_component=self.source_component,
-            )
+            conn = _open_connection(self.connection, self.source_system, self.source_component)
         except Exception as exc:  # pymavlink raises OSError, ValueError, SerialException...
             raise VehicleError(f"cannot open MAVLink connection {self.connection!r}: {exc}") from None
         conn.mav.robust_parsing = True
         self._udp = None
-        if isinstance(conn, mavutil.mavudp):
+        if isinstance(conn, UdpConnection):
             self._udp = UdpEndpoint(
                 conn, self.stats, self._send_lock, lambda: self.name, self._relock_after_s
             )

@@ -17,8 +17,10 @@ id comes from it. Drops are counted on the link's LinkStats (foreign_address, ba
 from __future__ import annotations
 
 import errno
+import importlib
 import logging
 import math
+import os
 import select
 import socket
 import threading
@@ -28,14 +30,158 @@ from typing import Any
 
 from swarm.clock import Clock
 from swarm.errors import VehicleError
+from swarm.mavlink import codec
 
-__all__ = ["UdpEndpoint", "FixedDestination", "NameCache", "check_port_free", "RCVBUF_BYTES", "BATCH"]
+__all__ = [
+    "UdpEndpoint",
+    "FixedDestination",
+    "NameCache",
+    "TelemetryMessage",
+    "UdpConnection",
+    "UDP_SCHEMES",
+    "dialect",
+    "check_port_free",
+    "RCVBUF_BYTES",
+    "BATCH",
+]
 
 _log = logging.getLogger(__name__)
 
 RCVBUF_BYTES = 1 << 20
 BATCH = 512  # datagrams read per wake-up before the reader sends its own heartbeat
 _HEADER_LEN_V1 = 6  # pymavlink's parser starts every frame expecting this + 2 bytes
+
+
+# The stream the link asks for at its control rate (and GLOBAL_POSITION_INT at 1 Hz): an unsigned
+# datagram of nothing else is decoded by swarm.mavlink.codec (struct and a C CRC) instead of
+# pymavlink's parser, which costs about three times as much per message.
+_TELEMETRY = {
+    s.id: s for s in (codec.spec(n) for n in ("LOCAL_POSITION_NED", "ATTITUDE", "GLOBAL_POSITION_INT"))
+}
+
+
+class TelemetryMessage:
+    """A telemetry message decoded by swarm.mavlink.codec: its fields as attributes, and the
+    accessors of pymavlink's messages that the link uses."""
+
+    def __init__(self, name: str, sysid: int, compid: int, fields: dict[str, Any]) -> None:
+        self.__dict__.update(fields)
+        self._type = name
+        self._src = sysid
+        self._comp = compid
+
+    def get_type(self) -> str:
+        return self._type
+
+    def get_srcSystem(self) -> int:
+        return self._src
+
+    def get_srcComponent(self) -> int:
+        return self._comp
+
+
+def parse_telemetry(data: bytes) -> list[TelemetryMessage] | None:
+    """The messages of a clean, unsigned-link datagram of telemetry only; None for anything else
+    (another message, a MAVLink 1 frame, any error), which pymavlink's parser then reads."""
+    errors: dict[str, int] = {}
+    frames = codec.parse_datagram(data, None, 0, errors)
+    if errors or not frames:
+        return None
+    out = []
+    for f in frames:
+        spec = _TELEMETRY.get(f.msgid)
+        if spec is None or f.version != 2:
+            return None
+        out.append(TelemetryMessage(spec.name, f.sysid, f.compid, spec.unpack(f.payload)))
+    return out
+
+
+# pymavlink connection strings of UDP sockets: scheme -> (bind and listen, broadcast).
+UDP_SCHEMES = {"udpin": (True, False), "udp": (True, False), "udpout": (False, False), "udpbcast": (False, True)}
+
+
+def dialect() -> Any:
+    """The MAVLink 2 dialect module pymavlink's mavutil loads: $MAVLINK_DIALECT, default all."""
+    return importlib.import_module(f"pymavlink.dialects.v20.{os.environ.get('MAVLINK_DIALECT', 'all')}")
+
+
+_next_link_id = 0  # mavutil numbers the signed links of a process the same way
+
+
+class UdpConnection:
+    """What VehicleLink uses of pymavlink's mavudp (the socket as `port`, the MAVLink object as
+    `mav`, the client set replies go to, signing), without importing pymavlink.mavutil: it
+    loads the MAVLink 1 `all` dialect and its expression helpers (~7 MB of an agent's memory)
+    that a UDP link never uses. The socket is bound and written to as mavudp does it; reading
+    is the UdpEndpoint's. connection: udpin:HOST:PORT, udp:, udpout:, udpbcast:."""
+
+    def __init__(self, connection: str, *, source_system: int = 255, source_component: int = 0) -> None:
+        scheme, _, device = connection.partition(":")
+        listen, broadcast = UDP_SCHEMES[scheme]
+        parts = device.split(":")
+        if len(parts) != 2:
+            raise ValueError("UDP ports must be specified as host:port")
+        host, port = parts[0], int(parts[1])
+        self.port = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.udp_server = listen
+        self.broadcast = False
+        try:
+            if listen:
+                self.port.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                self.port.bind((host, port))
+            else:
+                self.destination_addr = (host, port)
+                if broadcast:
+                    self.port.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+                    self.broadcast = True
+        except OSError:
+            self.port.close()
+            raise
+        self.port.setblocking(False)
+        self.last_address: tuple[str, int] | None = None
+        self.timeout = 0
+        self.clients: set[tuple[str, int]] = set()
+        self.clients_last_alive: dict[tuple[str, int], float] = {}
+        self._resolved: str | None = None
+        self.mav = dialect().MAVLink(self, srcSystem=source_system, srcComponent=source_component)
+        self.mav.robust_parsing = True
+
+    def write(self, buf: bytes) -> None:
+        """mavudp.write: to every client heard from (listening), else to the destination."""
+        try:
+            if self.udp_server:
+                for address in list(self.clients):
+                    self.port.sendto(buf, address)
+            else:
+                if self.last_address and self.broadcast:
+                    self.destination_addr = self.last_address
+                    self.broadcast = False
+                    self.port.connect(self.destination_addr)
+                if self.destination_addr[0] != self._resolved:
+                    self._resolved = self.destination_addr[0]
+                    self.destination_addr = (socket.gethostbyname(self._resolved), self.destination_addr[1])
+                self.port.sendto(buf, self.destination_addr)
+        except OSError:
+            pass
+
+    def post_message(self, msg: Any) -> None:
+        """mavutil's per-message bookkeeping (latest message by type, loss counts): unused here."""
+
+    def setup_signing(
+        self, secret_key: bytes, sign_outgoing: bool = True, allow_unsigned_callback: Any = None
+    ) -> None:
+        """mavfile.setup_signing: the key, the next link id, the signing clock (10 us since 2015)."""
+        global _next_link_id
+        signing = self.mav.signing
+        signing.secret_key = secret_key
+        signing.sign_outgoing = sign_outgoing
+        signing.allow_unsigned_callback = allow_unsigned_callback
+        signing.link_id = _next_link_id
+        _next_link_id = min(_next_link_id + 1, 255)
+        signing.timestamp = int((max(time.time(), 1420070400) - 1420070400) * 100 * 1000)
+
+    def close(self) -> None:
+        self.port.close()
 
 
 def check_port_free(connection: str, name: str) -> None:
@@ -252,7 +398,7 @@ class UdpEndpoint:
             self._remember_client(addr)
         conn = self.conn
         for msg in msgs:
-            if msg.get_type() != "BAD_DATA":
+            if msg.get_type() != "BAD_DATA" and not isinstance(msg, TelemetryMessage):
                 conn.post_message(msg)
             deliver(msg, recv_ns, addr)
 
@@ -264,6 +410,10 @@ class UdpEndpoint:
         datagram then counts once as bad data.
         """
         mav = self.conn.mav
+        if mav.signing.secret_key is None:
+            telemetry = parse_telemetry(data)
+            if telemetry is not None:
+                return list(telemetry)
         msgs: list[Any] = []
         damaged = 0
         try:
