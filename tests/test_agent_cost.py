@@ -148,3 +148,11 @@ def test_the_agent_process_loads_neither_mavutil_nor_a_mavlink_1_dialect():
     env = {k: v for k, v in os.environ.items() if k not in ("MAVLINK_DIALECT", "MAVLINK20")}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env).stdout
     assert out.strip() == "['pymavlink.dialects.v20', 'pymavlink.dialects.v20.common']"
+
+
+def test_a_mavlink_1_object_still_sends_mavlink_1():
+    from pymavlink.dialects.v10 import common as mavlink1
+
+    mav = mavlink1.MAVLink(_Sink(), srcSystem=245, srcComponent=191)
+    send_velocity_target(mav, 3, 1, (1.0, 0.0, 0.0))
+    assert mav.file.frames[0][0] == 0xFE

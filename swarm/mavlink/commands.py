@@ -45,6 +45,7 @@ _MSG_ID_HOME_POSITION = 242
 
 
 _SETPOINT = codec.spec("SET_POSITION_TARGET_LOCAL_NED")
+_MAVLINK2_DIALECTS = "pymavlink.dialects.v20."  # a v10 MAVLink object frames MAVLink 1: pymavlink packs
 
 
 def send_velocity_target(
@@ -64,9 +65,9 @@ def send_velocity_target(
     Unsigned, the frame is packed by swarm.mavlink.codec (byte for byte what pymavlink packs,
     tests/test_commands.py, at a third of the cost: the agent sends one per control tick) and
     written as pymavlink's send() writes it, with its sequence number. Signed, pymavlink packs
-    it (its signing state numbers every signed frame)."""
+    it (its signing state numbers every signed frame), as it does for a MAVLink 1 dialect."""
     vx, vy, vz = (float(v) for v in velocity_m_s)
-    if mav.signing.sign_outgoing:
+    if mav.signing.sign_outgoing or not type(mav).__module__.startswith(_MAVLINK2_DIALECTS):
         mav.set_position_target_local_ned_send(
             time_boot_ms,
             target_system,
