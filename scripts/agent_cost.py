@@ -1,7 +1,7 @@
 """What one agent process costs in a real run (issue 14): CPU, RSS, PSS and threads per agent.
 
     python scripts/agent_cost.py [--scenario scenarios/paper_square.toml] [--rate 20] [--router]
-                                 [--window 15] [--duration 30] [--tree DIR] [--label L]
+                                 [--window 15] [--duration 30] [--tree DIR] [--label L] [--keep DIR]
 
 Runs `swarm run` of the scenario at --rate (a copy of the scenario with [agents] rate_hz
 replaced) under `nice -n 15`, waits until every agent is running, then reads /proc over --window
@@ -94,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--tree", default=str(REPO), help="the checkout whose code runs (default this one)")
     ap.add_argument("--label", default="")
+    ap.add_argument("--keep", metavar="DIR", help="keep the run directory (logs, run.mcap) in DIR")
     args = ap.parse_args(argv)
     tree = Path(args.tree).resolve()
     text = Path(args.scenario).read_text()
@@ -101,7 +102,9 @@ def main(argv: list[str] | None = None) -> int:
     if n != 1:
         sys.exit(f"{args.scenario}: no single [agents] rate_hz line to replace")
     fleet = "cost" + uuid.uuid4().hex[:8]
-    with tempfile.TemporaryDirectory(prefix="agent-cost-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="agent-cost-") as scratch:
+        tmp = args.keep or scratch
+        Path(tmp).mkdir(parents=True, exist_ok=True)
         scenario = Path(tmp) / "scenario.toml"
         scenario.write_text(text)
         env = dict(os.environ)
