@@ -37,8 +37,10 @@ from swarm.recording.timing import lockstep_summary
 
 __all__ = [
     "Geometry",
+    "PAUSE_SETTLE_S",
     "STALL_GAP_S",
     "STALL_SETTLE_S",
+    "stall_caused_pauses",
     "build_report",
     "convergence_failure",
     "edge_geometry",
@@ -173,6 +175,26 @@ def stall_intervals(
     return sorted(out)
 
 
+PAUSE_SETTLE_S = 1.0  # after a resume: the law takes up the shape again (gain 5: ~5 time constants)
+
+
+def stall_caused_pauses(
+    stalls: Sequence[tuple[float, float, float]], pauses: Sequence[dict[str, Any]], end_s: float,
+    settle_s: float = PAUSE_SETTLE_S,
+) -> list[tuple[float, float, float]]:
+    """The fleet pauses (report.json "pauses") that began inside a stall of the machine (every
+    agent saw its neighbours go stale because the machine froze, not because one failed), as
+    stall intervals of their own: from the pause's start to settle_s after its resume (or to
+    end_s when it never resumed). Gap 0: they add nothing to the longest freeze."""
+    out = []
+    for p in pauses:
+        start = p["start_s"]
+        if any(a - STALL_SETTLE_S <= start <= b for a, b, _gap in stalls):
+            end = p["end_s"] + settle_s if p["end_s"] is not None else end_s
+            out.append((float(start), float(end), 0.0))
+    return out
+
+
 def freeze_allowance_m(t_s: np.ndarray, z: np.ndarray, longest_gap_s: float, h_s: float = 0.1) -> float:
     """The edge error a freeze of longest_gap_s explains: 0.5 max|z''| T^2.
 
@@ -201,7 +223,10 @@ def _stalls(run: RunData, geo: Geometry, worst: np.ndarray) -> dict[str, Any]:
     series = [run.truth_stamp_ns] + [loop.stamp_ns for loop in run.loops.values()]
     steady_t = geo.t[geo.steady]
     lo, hi = float(steady_t[0]), float(steady_t[-1])
-    stalls = [s for s in stall_intervals(series, origin_ns) if s[1] >= lo and s[0] <= hi]
+    machine = stall_intervals(series, origin_ns)
+    if run.t0_ns is not None and run.pause_wishes:
+        machine += stall_caused_pauses(machine, pause_episodes(run.pause_wishes, run.t0_ns), hi)
+    stalls = [s for s in machine if s[1] >= lo and s[0] <= hi]
     keep = np.ones(steady_t.size, dtype=bool)
     for a, b, _gap in stalls:
         keep &= ~((steady_t >= a) & (steady_t <= b))
