@@ -364,7 +364,8 @@ def test_a_pause_that_began_in_a_machine_stall_counts_as_the_stall():
     pauses (swarm/formation/pause.py) and resumes. That pause is the machine's, like the
     freeze: left out of the "outside the stalls" figure until PAUSE_SETTLE_S after its resume
     (the raw maximum keeps it). A pause that began elsewhere (an agent failed) stays in."""
-    from swarm.recording.report import PAUSE_SETTLE_S, STALL_SETTLE_S, stall_caused_pauses
+    from swarm.recording.pause_report import PAUSE_SETTLE_S, stall_caused_pauses
+    from swarm.recording.report import STALL_SETTLE_S
 
     stalls = [(10.0, 10.9, 0.6)]  # a 0.6 s freeze at 10 s, settled at 10.9 s
     pauses = [
@@ -373,5 +374,5 @@ def test_a_pause_that_began_in_a_machine_stall_counts_as_the_stall():
         {"start_s": 15.0, "end_s": 16.0},  # long after it
         {"start_s": 10.2, "end_s": None},  # began in it and never resumed: to the end
     ]
-    got = stall_caused_pauses(stalls, pauses, end_s=20.0)
+    got = stall_caused_pauses(stalls, pauses, 20.0, STALL_SETTLE_S)
     assert got == [(10.59, 12.1 + PAUSE_SETTLE_S, 0.0), (10.2, 20.0, 0.0)]

@@ -16,6 +16,7 @@ Nothing is excluded from the steady state: the pauses are given, not cut out.
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -24,7 +25,7 @@ from swarm.messages import PauseWish
 
 _NAMED = re.compile(r"neighbours \[([0-9, ]*)\] stale or lost")
 
-__all__ = ["pause_episodes", "mission_time", "pause_lines"]
+__all__ = ["PAUSE_SETTLE_S", "pause_episodes", "mission_time", "pause_lines", "stall_caused_pauses"]
 
 
 def pause_episodes(wishes: list[PauseWish], t0_ns: int | None) -> list[dict[str, Any]]:
@@ -118,3 +119,25 @@ def pause_lines(pauses: list[dict[str, Any]] | None) -> list[str]:
             f" agent {p['agent']}: {p['cause']} (agents {p['agents']})"
         )
     return lines
+
+
+PAUSE_SETTLE_S = 1.0  # after a resume: the law takes up the shape again (gain 5: ~5 time constants)
+
+
+def stall_caused_pauses(
+    stalls: Sequence[tuple[float, float, float]], pauses: Sequence[dict[str, Any]], end_s: float,
+    lead_s: float, settle_s: float = PAUSE_SETTLE_S,
+) -> list[tuple[float, float, float]]:
+    """The fleet pauses (report.json "pauses") that began inside a stall of the machine (every
+    agent saw its neighbours go stale because the machine froze, not because one failed), as
+    stall intervals of their own: from the pause's start to settle_s after its resume (or to
+    end_s when it never resumed). lead_s: how early before a stall's interval a pause may
+    begin and still count (the report's stall settle). Gap 0: they add nothing to the longest
+    freeze (swarm.recording.report uses them for its figure outside the machine's stalls)."""
+    out = []
+    for p in pauses:
+        start = p["start_s"]
+        if any(a - lead_s <= start <= b for a, b, _gap in stalls):
+            end = p["end_s"] + settle_s if p["end_s"] is not None else end_s
+            out.append((float(start), float(end), 0.0))
+    return out

@@ -28,7 +28,12 @@ import numpy as np
 from swarm.formation import scaling
 from swarm.messages import DesignRecord
 from swarm.recording.event_report import fault_lines, fault_section
-from swarm.recording.pause_report import mission_time, pause_episodes, pause_lines
+from swarm.recording.pause_report import (
+    mission_time,
+    pause_episodes,
+    pause_lines,
+    stall_caused_pauses,
+)
 from swarm.recording.phase_report import desired_for_pairs, mission_of, phase_lines, phase_section
 from swarm.recording.recovery_report import recovery_lines, recovery_section
 from swarm.recording.rundata import RunData, load_run
@@ -37,10 +42,8 @@ from swarm.recording.timing import lockstep_summary
 
 __all__ = [
     "Geometry",
-    "PAUSE_SETTLE_S",
     "STALL_GAP_S",
     "STALL_SETTLE_S",
-    "stall_caused_pauses",
     "build_report",
     "convergence_failure",
     "edge_geometry",
@@ -175,26 +178,6 @@ def stall_intervals(
     return sorted(out)
 
 
-PAUSE_SETTLE_S = 1.0  # after a resume: the law takes up the shape again (gain 5: ~5 time constants)
-
-
-def stall_caused_pauses(
-    stalls: Sequence[tuple[float, float, float]], pauses: Sequence[dict[str, Any]], end_s: float,
-    settle_s: float = PAUSE_SETTLE_S,
-) -> list[tuple[float, float, float]]:
-    """The fleet pauses (report.json "pauses") that began inside a stall of the machine (every
-    agent saw its neighbours go stale because the machine froze, not because one failed), as
-    stall intervals of their own: from the pause's start to settle_s after its resume (or to
-    end_s when it never resumed). Gap 0: they add nothing to the longest freeze."""
-    out = []
-    for p in pauses:
-        start = p["start_s"]
-        if any(a - STALL_SETTLE_S <= start <= b for a, b, _gap in stalls):
-            end = p["end_s"] + settle_s if p["end_s"] is not None else end_s
-            out.append((float(start), float(end), 0.0))
-    return out
-
-
 def freeze_allowance_m(t_s: np.ndarray, z: np.ndarray, longest_gap_s: float, h_s: float = 0.1) -> float:
     """The edge error a freeze of longest_gap_s explains: 0.5 max|z''| T^2.
 
@@ -225,7 +208,7 @@ def _stalls(run: RunData, geo: Geometry, worst: np.ndarray) -> dict[str, Any]:
     lo, hi = float(steady_t[0]), float(steady_t[-1])
     machine = stall_intervals(series, origin_ns)
     if run.t0_ns is not None and run.pause_wishes:
-        machine += stall_caused_pauses(machine, pause_episodes(run.pause_wishes, run.t0_ns), hi)
+        machine += stall_caused_pauses(machine, pause_episodes(run.pause_wishes, run.t0_ns), hi, STALL_SETTLE_S)
     stalls = [s for s in machine if s[1] >= lo and s[0] <= hi]
     keep = np.ones(steady_t.size, dtype=bool)
     for a, b, _gap in stalls:
