@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import socket
 import subprocess
 import sys
@@ -27,6 +28,8 @@ __all__ = [
     "free_port_base",
     "machine_stalled_through",
     "new_fleet",
+    "plant_sim_s",
+    "replay_verifies",
     "start_compose_prepare",
     "stop_compose_prepare",
     "wait_for",
@@ -119,6 +122,25 @@ def lockstep_swarm_run(
     ]
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=600, cwd=REPO)
     return RunResult(out, proc.returncode, proc.stdout, proc.stderr, fleet)
+
+
+def replay_verifies(mcap: Path, timeout_s: float = 300) -> str:
+    """`swarm replay MCAP --verify` of a recorded run: asserts it exits 0 with "verify: PASS"
+    and returns its stdout (for further checks such as the largest difference)."""
+    proc = subprocess.run(
+        [PY, "-m", "swarm", "replay", str(mcap), "--verify"],
+        cwd=REPO, capture_output=True, text=True, timeout=timeout_s,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-2000:]
+    assert "verify: PASS" in proc.stdout, proc.stdout[-3000:]
+    return proc.stdout
+
+
+def plant_sim_s(procs: Procs, name: str = "plant") -> float:
+    """A lockstep plant's latest sim time (s since the epoch) from its status lines (0 before
+    the first)."""
+    found = re.findall(r'"sim_s": ([0-9.]+)', procs.log(name))
+    return float(found[-1]) if found else 0.0
 
 
 _compose_prepare: Child | None = None

@@ -14,7 +14,17 @@ import time
 from pathlib import Path
 
 import pytest
-from support import PY, REPO, Procs, RunResult, free_port_base, new_fleet, wait_for
+from support import (
+    PY,
+    REPO,
+    Procs,
+    RunResult,
+    free_port_base,
+    new_fleet,
+    plant_sim_s,
+    replay_verifies,
+    wait_for,
+)
 
 from swarm.clock import SIM_EPOCH_NS
 from swarm.messages import ControlReport, FleetCommand, TruthFrame, decode
@@ -142,21 +152,10 @@ def test_report_gives_the_real_time_factor_and_replay_verifies(quiet_run):
     assert lockstep["sim_span_s"] > DURATION_S
     assert lockstep["dropped_vehicles"] == []
     assert "real-time factor" in quiet_run.stdout
-    proc = subprocess.run(
-        [PY, "-m", "swarm", "replay", str(quiet_run.mcap), "--verify"],
-        cwd=REPO, capture_output=True, text=True, timeout=300,
-    )
-    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
-    assert "verify: PASS" in proc.stdout + proc.stderr
+    replay_verifies(quiet_run.mcap)
 
 
 # --- a dead and a hung agent ----------------------------------------------------------------
-
-
-def _sim_s(procs: Procs) -> float:
-    """The plant's latest sim time (s since the epoch) from its status lines."""
-    found = re.findall(r'"sim_s": ([0-9.]+)', procs.log("plant"))
-    return float(found[-1]) if found else 0.0
 
 
 def _fleet(procs: Procs, tmp: Path, timeout_s: float) -> tuple[str, int]:
@@ -190,8 +189,8 @@ def test_killed_agent_leaves_the_barrier_and_its_neighbours_hold(tmp_path):
                  "the plant to see agent 3 gone")
         # Far sooner than the 30 s timeout: liveliness, not the timeout, took it out.
         assert time.monotonic() - killed_at < 15
-        sim_then = _sim_s(procs)
-        wait_for(lambda: _sim_s(procs) > sim_then + 2.0, 20, "sim time to go on without agent 3")
+        sim_then = plant_sim_s(procs)
+        wait_for(lambda: plant_sim_s(procs) > sim_then + 2.0, 20, "sim time to go on without agent 3")
         # Its vehicle fails safe in sim time; its neighbours (1, 2, 4 all neighbour 3) hold.
         wait_for(lambda: "vehicle 3: offboard setpoints lost: HOLD" in procs.log("plant"), 20,
                  "vehicle 3 to fail safe")
@@ -214,8 +213,8 @@ def test_stopped_agent_leaves_by_its_lease_and_comes_back(tmp_path):
             wait_for(lambda: "vehicle 2 left the lockstep barrier" in procs.log("plant"), 15,
                      "the plant to see agent 2 gone")
             assert time.monotonic() - stopped_at < 15
-            sim_then = _sim_s(procs)
-            wait_for(lambda: _sim_s(procs) > sim_then + 2.0, 20, "sim time to go on without agent 2")
+            sim_then = plant_sim_s(procs)
+            wait_for(lambda: plant_sim_s(procs) > sim_then + 2.0, 20, "sim time to go on without agent 2")
         finally:
             procs["agent2"].signal(signal.SIGCONT)
         wait_for(lambda: "vehicle 2 rejoined the lockstep barrier" in procs.log("plant"), 30,

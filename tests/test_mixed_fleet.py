@@ -11,7 +11,7 @@ import json
 import subprocess
 
 import pytest
-from support import PY, REPO, free_port_base, new_fleet
+from support import PY, REPO, free_port_base, new_fleet, replay_verifies
 
 from swarm.recording.report import convergence_failure
 
@@ -52,9 +52,4 @@ def test_two_px4_and_two_ardupilot_fly_the_square_like_four_px4(paper_lockstep_r
     a, b = mixed["steady_state_max_abs_error_m"], px4["steady_state_max_abs_error_m"]
     print(f"steady-state max |e| (raw, lockstep) mixed {a:.6f} m, all-PX4 {b:.6f} m")
     assert abs(a - b) < 0.01, f"mixed {a:.4f} m vs all-PX4 {b:.4f} m"
-    verify = subprocess.run(
-        [PY, "-m", "swarm", "replay", str(out / "run.mcap"), "--verify"],
-        capture_output=True, text=True, timeout=240, cwd=REPO,
-    )
-    assert verify.returncode == 0 and "verify: PASS" in verify.stdout, verify.stdout[-3000:] + verify.stderr[-2000:]
-    assert "max |diff| 0 m/s" in verify.stdout
+    assert "max |diff| 0 m/s" in replay_verifies(out / "run.mcap")

@@ -33,7 +33,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support import PY, REPO, Procs, RunResult, free_port_base, new_fleet, wait_for
+from support import (
+    PY,
+    REPO,
+    Procs,
+    RunResult,
+    free_port_base,
+    new_fleet,
+    plant_sim_s,
+    replay_verifies,
+    wait_for,
+)
 
 from swarm.formation import scaling
 from swarm.messages import ControlReport, FleetCommand, PauseWish, TruthFrame, decode
@@ -218,20 +228,10 @@ def test_the_report_lists_the_pause_and_judges_the_steady_state_on_the_mission_c
 
 
 def test_replay_verifies_every_command_across_the_pause(held_run):
-    proc = subprocess.run(
-        [PY, "-m", "swarm", "replay", str(held_run.mcap), "--verify"],
-        cwd=REPO, capture_output=True, text=True, timeout=300,
-    )
-    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
-    assert "verify: PASS" in proc.stdout + proc.stderr
+    replay_verifies(held_run.mcap)
 
 
 # --- lockstep: agent 2 frozen ------------------------------------------------------------------
-
-
-def _sim_s(procs: Procs) -> float:
-    found = re.findall(r'"sim_s": ([0-9.]+)', procs.log("plant"))
-    return float(found[-1]) if found else 0.0
 
 
 def _lockstep_fleet(procs: Procs, root: Path, duration_s: float) -> str:
@@ -260,14 +260,14 @@ def test_a_frozen_agent_pauses_the_whole_fleet_on_one_clock_in_lockstep(tmp_path
     mid-tick more often (the freeze that left it one period off: swarm.formation.pause._stand)."""
     with Procs(tmp_path) as procs:
         _lockstep_fleet(procs, tmp_path, duration_s=24.0)
-        start_sim = _sim_s(procs)
-        wait_for(lambda: _sim_s(procs) >= start_sim + 4.0, 60, "4 s of mission")
+        start_sim = plant_sim_s(procs)
+        wait_for(lambda: plant_sim_s(procs) >= start_sim + 4.0, 60, "4 s of mission")
         procs["agent2"].signal(signal.SIGSTOP)
         try:
             wait_for(lambda: "vehicle 2 left the lockstep barrier" in procs.log("plant"), 20,
                      "the plant to see agent 2 gone")
-            left = _sim_s(procs)
-            wait_for(lambda: _sim_s(procs) >= left + 1.0, 30, "1 s of sim time without agent 2")
+            left = plant_sim_s(procs)
+            wait_for(lambda: plant_sim_s(procs) >= left + 1.0, 30, "1 s of sim time without agent 2")
         finally:
             procs["agent2"].signal(signal.SIGCONT)
         wait_for(lambda: procs["ground"].poll() is not None, 240,

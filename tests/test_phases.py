@@ -17,7 +17,16 @@ import time
 import msgspec
 import numpy as np
 import pytest
-from support import PY, REPO, Procs, free_port_base, lockstep_swarm_run, new_fleet, wait_for
+from support import (
+    PY,
+    REPO,
+    Procs,
+    free_port_base,
+    lockstep_swarm_run,
+    new_fleet,
+    replay_verifies,
+    wait_for,
+)
 
 from swarm.errors import RigidityError, ScalingError, ScenarioError
 from swarm.formation import phase_law
@@ -139,12 +148,7 @@ def test_phased_mission_lockstep_acceptance(tmp_path):
     for switch in section["switches"]:
         assert switch["agents"] == 4 and switch["same_tick"], switch
         assert set(switch["first_tick_t_s"].values()) == {switch["at_s"]}
-    verify = subprocess.run(
-        [PY, "-m", "swarm", "replay", str(run.mcap), "--verify"],
-        capture_output=True, text=True, timeout=300, cwd=REPO,
-    )
-    assert verify.returncode == 0, verify.stdout[-2000:] + verify.stderr[-2000:]
-    assert "verify: PASS" in verify.stdout
+    replay_verifies(run.mcap)
 
 
 # --- swarm-ground phase on a fleet in flight (slow) -------------------------------------------
@@ -224,11 +228,7 @@ def test_live_phase_upload_refused_then_accepted(tmp_path):
     assert len(active) == 4
     for cids in active.values():
         assert len(dict.fromkeys(cids)) == 2, active
-    verify = subprocess.run(
-        [PY, "-m", "swarm", "replay", str(out / "run.mcap"), "--verify"],
-        capture_output=True, text=True, timeout=300, cwd=REPO,
-    )
-    assert verify.returncode == 0 and "verify: PASS" in verify.stdout, verify.stdout[-2000:]
+    replay_verifies(out / "run.mcap")
 
 
 def test_mission_service_serves_and_adopts_a_phase_upload():
