@@ -32,6 +32,7 @@ engine and the images are built while the first tests run, not in test_compose's
 from __future__ import annotations
 
 import argparse
+import calendar
 import json
 import os
 import re
@@ -251,30 +252,55 @@ def wait_exit(name: str, timeout_s: float) -> int:
     return int(proc.stdout.strip().splitlines()[-1])
 
 
+_SUMMARY = re.compile(rb"(\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d)(\.\d+)?Z t (-?\d+(?:\.\d+)?)/")
+
+
+def mission_t0_from_log(text: bytes) -> float | None:
+    """The mission's t0 on this machine's clock (s since the epoch) from `podman logs
+    --timestamps` of the ground station: each one-line-per-second summary ("t 10.1/20 s | ...")
+    carries the time conmon wrote it down and the mission time it shows. The latest line wins
+    (a ground hold would move t0)."""
+    found = None
+    for m in _SUMMARY.finditer(text):
+        stamp = calendar.timegm(time.strptime(m.group(1).decode(), "%Y-%m-%dT%H:%M:%S"))
+        found = stamp + float(m.group(2) or 0.0) - float(m.group(3))
+    return found
+
+
 def wait_mission_time(ground: str, at_s: float, timeout_s: float) -> float:
-    """Follow the ground station's one-line-per-second summary ("t 10.1/20 s | ...") until the
-    mission time reaches at_s; one `podman logs -f`, not a poll (podman calls are not free)."""
-    follow = subprocess.Popen(["podman", "logs", "-f", ground], stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True)
+    """Return when the mission time reaches at_s, the mission time then. One `podman logs -f
+    --timestamps` (podman calls are not free) gives the mission's t0 on this clock; the wait is
+    for t0 + at_s, not for a line to arrive: the S9 rehearsal (2026-12-22) killed agent 2 five
+    seconds after the mission had ended, on a line the follower read long after it was written.
+    A mission already more than 1 s past at_s when its log is first read is an error saying so."""
+    follow = subprocess.Popen(["podman", "logs", "-f", "--timestamps", ground], stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT)
     deadline = time.monotonic() + timeout_s
-    last = None
+    seen = b""
+    t0 = None
     try:
         with selectors.DefaultSelector() as sel:
             sel.register(follow.stdout, selectors.EVENT_READ)
-            while time.monotonic() < deadline:
+            while time.monotonic() < deadline and t0 is None:
                 if not sel.select(timeout=1.0):
                     continue
-                line = follow.stdout.readline()
-                if not line:
+                chunk = os.read(follow.stdout.fileno(), 65536)
+                if not chunk:
                     break  # the ground station exited
-                if m := re.match(r"t (-?\d+(?:\.\d+)?)/", line):
-                    last = float(m.group(1))
-                    if last >= at_s:
-                        return last
+                seen = (seen + chunk)[-65536:]
+                t0 = mission_t0_from_log(seen)
     finally:
         follow.kill()
         follow.wait()
-    raise ComposeTestError(f"mission time never reached {at_s:g} s (last seen: {last}); see {ground}'s log")
+    if t0 is None:
+        raise ComposeTestError(f"the ground station showed no mission time within {timeout_s:g} s; see {ground}'s log")
+    late = time.time() - (t0 + at_s)
+    if late > 1.0:
+        raise ComposeTestError(
+            f"the mission was already at {at_s + late:.1f} s, past {at_s:g} s, when {ground}'s log was first read"
+        )
+    time.sleep(max(0.0, -late))
+    return round(time.time() - t0, 2)
 
 
 def kill_agent_mid_run(agent: int, at_s: float, hold_s: float, timeout_s: float) -> dict:

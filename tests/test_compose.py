@@ -187,6 +187,24 @@ def _compose_test(out: Path, *extra: str) -> tuple[int, str]:
     return proc.returncode, log
 
 
+def test_the_kill_instant_comes_from_the_logs_timestamps_not_from_when_a_line_is_read():
+    """scripts/compose_test.py kills an agent at the mission time t0 + at_s, with t0 from podman's
+    timestamps of the ground station's summary lines (podman 4.3's k8s-file output: a partial
+    line's newline comes after the next stamp), however late the follower reads them."""
+    sys.path.insert(0, str(REPO / "scripts"))
+    try:
+        import compose_test
+    finally:
+        sys.path.remove(str(REPO / "scripts"))
+    log = (b"2026-12-22T10:53:30.5Z design ok\n"
+           b"2026-12-22T10:53:47.249927610Z t 1.1/20 s | agents: 4 running2026-12-22T10:53:47.25Z \n"
+           b"2026-12-22T10:53:48.300000000Z t 2.1/20 s | agents: 4 running\n")
+    epoch = 1_797_936_826  # 2026-12-22T10:53:46Z
+    assert compose_test.mission_t0_from_log(log) == pytest.approx(epoch + 0.2, abs=1e-6)  # the latest line
+    assert compose_test.mission_t0_from_log(log[:-40]) == pytest.approx(epoch + 0.149927610, abs=1e-6)
+    assert compose_test.mission_t0_from_log(b"2026-12-22T10:53:30.5Z design ok\n") is None
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
 @needs_podman
