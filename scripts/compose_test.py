@@ -306,11 +306,15 @@ def wait_mission_time(ground: str, at_s: float, timeout_s: float) -> float:
 def kill_agent_mid_run(agent: int, at_s: float, hold_s: float, timeout_s: float) -> dict:
     ground, victim = container("ground"), container(f"agent{agent}")
     t = wait_mission_time(ground, at_s, timeout_s)
-    kill_ns = time.time_ns()  # one kernel, one CLOCK_REALTIME: the containers stamp with it too
+    # One kernel, one CLOCK_REALTIME: the containers stamp with it too. The agent died between
+    # the two instants (podman kill returns once the signal is delivered; a podman call on a
+    # loaded machine takes a few hundred ms).
+    kill_ns = time.time_ns()
     sh("podman", "kill", victim, capture=True)
-    say(f"podman kill {victim} at mission time ~{t:g} s")
+    killed_ns = time.time_ns()
+    say(f"podman kill {victim} at mission time ~{t:g} s (returned after {(killed_ns - kill_ns) / 1e9:.3f} s)")
     time.sleep(hold_s)
-    return {"killed_agent": agent, "kill_ns": kill_ns, "kill_mission_t_s": t}
+    return {"killed_agent": agent, "kill_ns": kill_ns, "killed_ns": killed_ns, "kill_mission_t_s": t}
 
 
 def collect_logs(out: Path) -> None:

@@ -247,7 +247,10 @@ def test_podman_kill_of_an_agent_makes_its_neighbours_hold_and_run_mcap_survives
     code, log = _compose_test(tmp_path, "--kill-agent", str(victim), "--kill-at-s", "10", "--hold-s", "3")
     assert code == 0, log[-4000:]
     notes = json.loads((tmp_path / "compose.json").read_text())
-    kill_ns = notes["kill_ns"]
+    # The agent died between kill_ns (before `podman kill`) and killed_ns (after it returned: a
+    # podman call on a loaded machine takes a few hundred ms; S10 saw a report of agent 2 0.1 s
+    # past kill_ns). The bounds below are on a loaded machine in real time: generous.
+    kill_ns, killed_ns = notes["kill_ns"], notes["killed_ns"]
     # The recorder's volume held a complete, readable file (the recorder finished it on SIGTERM).
     state, controls, statuses, truth = _decode(tmp_path / "run.mcap")
     assert state.complete and not state.truncated, state
@@ -263,19 +266,19 @@ def test_podman_kill_of_an_agent_makes_its_neighbours_hold_and_run_mcap_survives
     # never had; whatever it was, it now fails this test.
     assert truth[-1].stamp_ns - kill_ns > 2 * NS, (truth[-1].stamp_ns - kill_ns) / NS
     # The dead agent says nothing more.
-    assert not [r for r in controls if r.agent_id == victim and r.stamp_ns > kill_ns + NS // 10]
+    assert not [r for r in controls if r.agent_id == victim and r.stamp_ns > killed_ns + NS // 20]
     for nb in neighbours:
         mine = sorted((r for r in controls if r.agent_id == nb and r.stamp_ns >= kill_ns), key=lambda r: r.stamp_ns)
         first = next((r for r in mine if r.holding and victim in r.stale_neighbours), None)
         assert first is not None, f"agent {nb} never held for its dead neighbour {victim}"
         print(f"agent {nb} held {(first.stamp_ns - kill_ns) / NS:.3f} s after the kill: {first.hold_reason}")
-        assert first.stamp_ns - kill_ns < NS // 2
+        assert first.stamp_ns - killed_ns < NS
         assert f"neighbour {victim} not alive" in first.hold_reason
         span = [r for r in mine if r.stamp_ns >= first.stamp_ns]
         assert span and all(r.holding and victim in r.stale_neighbours for r in span)
         # The fleet pause coasts with the victim's vehicle until its failsafe, then holds.
         coast_end = max((r.stamp_ns for r in span if r.coast_body_m_s is not None), default=first.stamp_ns)
-        assert coast_end - kill_ns <= 0.55 * NS  # (kill_ns: the test's clock, before the signal)
+        assert coast_end - killed_ns <= NS  # the victim's vehicle's setpoint-loss time (0.5 s) after its death
         assert all(r.command_body_m_s[:2] == [0.0, 0.0] for r in span if r.stamp_ns > coast_end)
         held = [s for s in statuses if s.agent_id == nb and s.stamp_ns >= kill_ns]
         assert any(s.state == "holding" and victim in s.stale_neighbours for s in held), held
@@ -283,7 +286,7 @@ def test_podman_kill_of_an_agent_makes_its_neighbours_hold_and_run_mcap_survives
     # The law is local: agent 4 does not neighbour the dead agent and never counts it stale.
     assert all(victim not in r.stale_neighbours for r in controls if r.agent_id in others)
     # The dead agent's vehicle stopped by itself (the plant's offboard-loss failsafe).
-    still = [f for f in truth if f.stamp_ns >= kill_ns + 8 * NS // 10]
+    still = [f for f in truth if f.stamp_ns >= killed_ns + 8 * NS // 10]
     assert still and max(_speed(f, victim) for f in still) < STILL_M_S
     assert notes["exit_codes"][f"agent{victim}"] == "137"
     assert "left behind: 0 containers, networks none" in log
