@@ -21,10 +21,14 @@ Angles in degrees (lat_deg, lon_deg), altitudes in metres above mean sea level (
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
-import numpy as np
-from numpy.typing import ArrayLike
+if TYPE_CHECKING:
+    import numpy as np
+    from numpy.typing import ArrayLike
+
+# numpy is imported by the functions of arrays, not here: an agent process only ever calls the
+# one-point functions in plain floats, and numpy is ~19 MB of its memory (issue 14).
 
 __all__ = [
     "Geodetic",
@@ -35,6 +39,7 @@ __all__ = [
     "geodetic_to_ned",
     "geodetic_difference_ned",
     "difference_ned_m",
+    "to_ned_m",
 ]
 
 WGS84_A_M = 6378137.0
@@ -52,6 +57,8 @@ class Geodetic(NamedTuple):
 
 def ned_scales(lat_deg: float | np.ndarray, alt_m: float | np.ndarray = 0.0) -> tuple:
     """Metres per degree of latitude and of longitude at a reference latitude and altitude."""
+    import numpy as np
+
     lat_rad = np.radians(lat_deg)
     s = np.sin(lat_rad)
     w = np.sqrt(1.0 - _E2 * s * s)
@@ -84,6 +91,8 @@ def _wrap_lon_float(lon_deg: float) -> float:
 
 def _wrap_lon_deg(lon_deg: np.ndarray) -> np.ndarray:
     # Only wraps values outside [-180, 180): leaves ordinary longitudes bit-identical.
+    import numpy as np
+
     lon = np.asarray(lon_deg, dtype=float)
     out_of_range = (lon < -180.0) | (lon >= 180.0)
     if np.any(out_of_range):
@@ -92,6 +101,8 @@ def _wrap_lon_deg(lon_deg: np.ndarray) -> np.ndarray:
 
 
 def _scalar_or_array(x: np.ndarray) -> float | np.ndarray:
+    import numpy as np
+
     return float(x) if np.ndim(x) == 0 else x
 
 
@@ -106,6 +117,8 @@ def ned_to_geodetic(origin: Geodetic, ned_m: ArrayLike) -> Geodetic:
             float(_wrap_lon_float(origin.lon_deg + e / k_e)),
             float(origin.alt_m - d),
         )
+    import numpy as np
+
     ned = np.asarray(ned_m, dtype=float)
     if ned.shape[-1:] != (3,):
         raise ValueError(f"ned_m must have a last dimension of 3, got shape {ned.shape}")
@@ -120,6 +133,8 @@ def geodetic_to_ned(
     origin: Geodetic, lat_deg: ArrayLike, lon_deg: ArrayLike, alt_m: ArrayLike
 ) -> np.ndarray:
     """NED offsets (metres, shape (..., 3)) of geodetic points from origin; exact inverse."""
+    import numpy as np
+
     k_n, k_e = ned_scales(origin.lat_deg, origin.alt_m)
     dlat = np.asarray(lat_deg, dtype=float) - origin.lat_deg
     dlon = _wrap_lon_deg(np.asarray(lon_deg, dtype=float) - origin.lon_deg)
@@ -135,6 +150,8 @@ def geodetic_difference_ned(
 
     Default reference: the midpoint of a and b, which makes the result exactly antisymmetric.
     """
+    import numpy as np
+
     a_lat, a_lon, a_alt = (np.asarray(v, dtype=float) for v in a)
     b_lat, b_lon, b_alt = (np.asarray(v, dtype=float) for v in b)
     if reference is None:
@@ -158,3 +175,14 @@ def difference_ned_m(a: Geodetic, b: Geodetic) -> tuple[float, float, float]:
     b_lat, b_lon, b_alt = float(b.lat_deg), float(b.lon_deg), float(b.alt_m)
     k_n, k_e = _scales_float((a_lat + b_lat) * 0.5, (a_alt + b_alt) * 0.5)
     return (a_lat - b_lat) * k_n, _wrap_lon_float(a_lon - b_lon) * k_e, -(a_alt - b_alt)
+
+
+def to_ned_m(origin: Geodetic, lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, float, float]:
+    """geodetic_to_ned of one point in plain floats: the same numbers, bit for bit (an agent's
+    origin estimate, once per GLOBAL_POSITION_INT)."""
+    o_lat, o_lon, o_alt = float(origin.lat_deg), float(origin.lon_deg), float(origin.alt_m)
+    k_n, k_e = _scales_float(o_lat, o_alt)
+    dlat = float(lat_deg) - o_lat
+    dlon = _wrap_lon_float(float(lon_deg) - o_lon)
+    dalt = float(alt_m) - o_alt
+    return dlat * k_n, dlon * k_e, -dalt

@@ -156,3 +156,83 @@ def test_a_mavlink_1_object_still_sends_mavlink_1():
     mav = mavlink1.MAVLink(_Sink(), srcSystem=245, srcComponent=191)
     send_velocity_target(mav, 3, 1, (1.0, 0.0, 0.0))
     assert mav.file.frames[0][0] == 0xFE
+
+
+def test_to_ned_m_of_one_point_is_geodetic_to_ned_bit_for_bit():
+    rng = np.random.default_rng(17)
+    for origin in _points(rng, 300):
+        lat, lon, alt = origin.lat_deg + rng.uniform(-1e-3, 1e-3), origin.lon_deg + rng.uniform(-1e-3, 1e-3), origin.alt_m + 5.0
+        assert list(geo.to_ned_m(origin, lat, lon, alt)) == geo.geodetic_to_ned(origin, lat, lon, alt).tolist()
+    origin = geo.Geodetic(10.0, 179.9999, 5.0)  # the wrap
+    assert list(geo.to_ned_m(origin, 10.0001, -179.9999, 7.0)) == geo.geodetic_to_ned(origin, 10.0001, -179.9999, 7.0).tolist()
+
+
+_WITHOUT_NUMPY = """
+import sys
+from agent_proc import set_agent_environment; set_agent_environment()
+import agent_proc.__main__, agent_proc.process
+import msgspec
+from swarm import geo
+from swarm.formation import control
+from swarm.mavlink.timesync import OriginEstimate
+from swarm.messages import AgentConfig, AgentState
+configs, states, now_ns, t0_ns = msgspec.json.decode(sys.stdin.buffer.read())
+states = {s["agent_id"]: msgspec.convert(s, AgentState) for s in states}
+origin = OriginEstimate()
+origin.report(geo.Geodetic(47.397742, 8.545594, 488.0), "home_position")
+origin.add(473977420, 85455940, 488000, (0.5, 0.25, -0.1))
+origin.report(geo.Geodetic(47.397743, 8.545594, 488.0), "home_position")
+out = []
+for raw in configs:
+    cfg = msgspec.convert(raw, AgentConfig)
+    assert control.check_config(cfg, fleet=cfg.fleet, agent_id=cfg.agent_id) == ""
+    own = states[cfg.agent_id]
+    out.append([list(control.compute_command(cfg, own, states, now_ns, t0_ns).command_body_m_s),
+                list(control.takeoff_command(cfg, own, now_ns))])
+print(msgspec.json.encode({"numpy": sorted(m for m in sys.modules if m.split(".")[0] == "numpy"), "out": out}).decode())
+"""
+
+
+def test_an_agent_flies_its_ticks_without_numpy():
+    """An agent process (issue 14: numpy is ~19 MB of its memory) checks its configuration and
+    computes its ticks without importing numpy, and gets the numbers it would get with it."""
+    import subprocess
+    import sys
+
+    import msgspec
+
+    from swarm.formation import control
+    from swarm.messages import AgentConfig, AgentState, ConfigEdge, MuComponents, ScalingSine
+
+    origin = geo.Geodetic(47.397742, 8.545594, 488.0)
+    ned = {1: (0.0, 0.0), 2: (15.2, 0.3), 3: (14.8, 15.1), 4: (-0.2, 14.9)}
+    t0_ns, now_ns = 1_700_000_000_000_000_000, 1_700_000_003_000_000_000
+    states = {}
+    for i, (n, e) in ned.items():
+        g = geo.ned_to_geodetic(origin, (n, e, -10.0))
+        states[i] = AgentState(
+            agent_id=i, seq=1, stamp_ns=now_ns - 15_000_000, lat_deg=g.lat_deg, lon_deg=g.lon_deg, alt_m=g.alt_m,
+            velocity_ned_m_s=[1.0, -0.5, 0.1], yaw_rad=0.3 * i, position_local_ned_m=[n, e, -9.0],
+        )
+    edges = [(1, 2), (2, 3), (3, 1), (4, 3), (4, 1)]
+    configs = [
+        AgentConfig(
+            fleet="unit", agent_id=i, config_id=7, dims=2, gain=5.0, altitude_m=10.0,
+            scaling=ScalingSine(amplitude=0.2, omega=1.5),
+            edges=[
+                ConfigEdge(edge=k + 1, tail=t, head=h, d_star_m=15.0 + k, mu=MuComponents(rotation=0.1 * k, scaling=-0.2))
+                for k, (t, h) in enumerate(edges) if i in (t, h)
+            ],
+        )
+        for i in ned
+    ]
+    payload = msgspec.json.encode([configs, list(states.values()), now_ns, t0_ns])
+    run = subprocess.run([sys.executable, "-c", _WITHOUT_NUMPY], input=payload, capture_output=True, check=True)
+    got = msgspec.json.decode(run.stdout)
+    assert got["numpy"] == []
+    assert not any(control.compute_command(c, states[c.agent_id], states, now_ns, t0_ns).holding for c in configs)
+    assert got["out"] == [
+        [list(control.compute_command(c, states[c.agent_id], states, now_ns, t0_ns).command_body_m_s),
+         list(control.takeoff_command(c, states[c.agent_id], now_ns))]
+        for c in configs
+    ]

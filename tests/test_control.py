@@ -141,7 +141,7 @@ def test_extrapolation_to_the_control_instant():
         np.testing.assert_allclose(got.command_body_m_s[:2], want.command_body_m_s[:2], atol=GEO_ATOL)
         assert got.data_age_s == pytest.approx(0.02)
         raw = control.compute_command(make_config(i, extrapolate=False), old[i], old, NOW_NS, T0_NS)
-        assert np.linalg.norm(raw.command_body_m_s[:2] - want.command_body_m_s[:2]) > 1e-3
+        assert np.linalg.norm(np.subtract(raw.command_body_m_s[:2], want.command_body_m_s[:2])) > 1e-3
 
 
 def test_relative_vector_is_antisymmetric_and_3d_uses_altitude():
@@ -174,7 +174,7 @@ def test_stale_missing_and_dead_neighbours_make_it_hold():
     out = control.compute_command(cfg, old[1], old, NOW_NS, T0_NS)
     assert out.holding and out.stale_neighbours == [3]
     assert "neighbour 3 stale" in out.hold_reason
-    assert out.command_body_m_s[:2].tolist() == [0.0, 0.0] and out.edges == []
+    assert list(out.command_body_m_s[:2]) == [0.0, 0.0] and out.edges == []
 
     missing = {k: v for k, v in states.items() if k != 4}
     out = control.compute_command(cfg, missing[1], missing, NOW_NS, T0_NS)
@@ -202,10 +202,10 @@ def test_holding_keeps_the_altitude_in_2d_and_stops_in_3d():
     out = control.compute_command(cfg, low, {}, NOW_NS, T0_NS)
     assert out.holding
     expect = max(-control.MAX_CLIMB_M_S, -control.ALTITUDE_GAIN_PER_S * 4.0)
-    assert out.command_body_m_s.tolist() == [0.0, 0.0, expect]
+    assert list(out.command_body_m_s) == [0.0, 0.0, expect]
     assert out.command_body_m_s[2] < 0  # climbing is negative down
     cfg3 = make_config(1, dims=3)
-    assert control.compute_command(cfg3, low, {}, NOW_NS, T0_NS).command_body_m_s.tolist() == [0, 0, 0]
+    assert list(control.compute_command(cfg3, low, {}, NOW_NS, T0_NS).command_body_m_s) == [0, 0, 0]
 
 
 def test_a_fleet_pause_coasts_with_the_given_velocity_only_when_nothing_else_holds_it():
@@ -218,20 +218,20 @@ def test_a_fleet_pause_coasts_with_the_given_velocity_only_when_nothing_else_hol
     held = control.compute_command(cfg, states[1], states, NOW_NS, T0_NS, not_alive=[2], hold_reason=pause)
     # 2D: the coast's horizontal velocity, the hold's altitude loop; still a hold (the pause's).
     assert out.holding and out.hold_reason.endswith(control.COASTING) and out.stale_neighbours == [2]
-    assert out.command_body_m_s.tolist() == [1.5, -0.5, held.command_body_m_s[2]]
+    assert list(out.command_body_m_s) == [1.5, -0.5, held.command_body_m_s[2]]
     cfg3 = make_config(1, dims=3)
     out3 = control.compute_command(cfg3, states[1], states, NOW_NS, T0_NS, hold_reason=pause, coast_body_m_s=coast)
-    assert out3.command_body_m_s.tolist() == coast
+    assert list(out3.command_body_m_s) == coast
     # Not on a ground hold, nor with its own state stale, nor under a safety guard.
     ground = control.compute_command(cfg, states[1], states, NOW_NS, T0_NS, hold_reason=control.COMMANDED_HOLD,
                                      coast_body_m_s=coast)
-    assert ground.command_body_m_s[:2].tolist() == [0.0, 0.0]
+    assert list(ground.command_body_m_s[:2]) == [0.0, 0.0]
     stale_own = make_state(1, [P_NOW[0][0], P_NOW[0][1], -ALT_M], stamp_ns=NOW_NS - 10**9)
     out = control.compute_command(cfg, stale_own, states, NOW_NS, T0_NS, hold_reason=pause, coast_body_m_s=coast)
-    assert out.command_body_m_s[:2].tolist() == [0.0, 0.0]
+    assert list(out.command_body_m_s[:2]) == [0.0, 0.0]
     guarded = msgspec.structs.replace(cfg, safety=ConfigSafety(min_separation_m=1.0))
     out = control.compute_command(guarded, states[1], states, NOW_NS, T0_NS, hold_reason=pause, coast_body_m_s=coast)
-    assert out.command_body_m_s[:2].tolist() == [0.0, 0.0]
+    assert list(out.command_body_m_s[:2]) == [0.0, 0.0]
 
 
 def test_altitude_loop_uses_local_height_above_home():
@@ -253,7 +253,7 @@ def test_command_is_clipped_to_max_speed():
     assert np.linalg.norm(out.command_body_m_s[:2]) == pytest.approx(2.0)
     assert np.linalg.norm(out.law_body_m_s) > 2.0
     np.testing.assert_allclose(
-        out.command_body_m_s[:2] / 2.0, out.law_body_m_s / np.linalg.norm(out.law_body_m_s)
+        np.asarray(out.command_body_m_s[:2]) / 2.0, np.asarray(out.law_body_m_s) / np.linalg.norm(out.law_body_m_s)
     )
 
 
@@ -314,7 +314,7 @@ def test_replay_reproduces_the_command_exactly_from_wire_messages():
             decode(encode(cfg), AgentConfig), wire_report,
             lambda ref, rec=recorded: rec.get((ref.agent_id, ref.seq, ref.stamp_ns)), T0_NS,
         )
-        assert again.command_body_m_s.tolist() == wire_report.command_body_m_s
+        assert list(again.command_body_m_s) == wire_report.command_body_m_s
         assert again.holding == wire_report.holding
 
 
@@ -333,4 +333,4 @@ def test_unusable_states_hold_and_never_raise():
     bad_own = msgspec.structs.replace(states[1], yaw_rad=math.inf)
     out = control.compute_command(cfg, bad_own, states, NOW_NS, T0_NS)
     assert out.holding and "own state unusable" in out.hold_reason
-    assert out.command_body_m_s.tolist() == [0.0, 0.0, 0.0]
+    assert list(out.command_body_m_s) == [0.0, 0.0, 0.0]

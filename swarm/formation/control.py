@@ -37,12 +37,11 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from swarm import geo
 from swarm.errors import DesignError, ScalingError
-from swarm.formation import law, phase_law, safety, scaling
+from swarm.formation import law, phase_law, scaling
 from swarm.messages import (
     AgentConfig,
     AgentState,
@@ -54,6 +53,13 @@ from swarm.messages import (
     ScalingRamp,
     ScalingSine,
 )
+
+if TYPE_CHECKING:
+    import numpy as np
+
+# numpy and swarm.formation.safety (which needs numpy) are imported where they are used, not
+# here: an agent's tick runs in plain floats, and an agent process without numpy is ~19 MB
+# smaller (issue 14). The commands are tuples of floats for the same reason.
 
 __all__ = [
     "ControlOutput",
@@ -87,9 +93,9 @@ VALIDATION_HORIZON_S = 3600.0  # an agent does not know the mission length: one 
 
 @dataclass(frozen=True)
 class ControlOutput:
-    """What one tick computed. command_body_m_s is (3,): forward, right, down (m/s)."""
+    """What one tick computed. command_body_m_s is (forward, right, down) in m/s."""
 
-    command_body_m_s: np.ndarray
+    command_body_m_s: tuple[float, float, float]
     t_s: float  # mission time of the control instant
     edges: list[EdgeReport] = field(default_factory=list)  # at the law's instant, t_s + hold_lead_s
     holding: bool = False
@@ -99,12 +105,14 @@ class ControlOutput:
     neighbour_inputs: list[NeighbourInput] = field(default_factory=list)
     data_age_s: float = 0.0  # oldest input's age at the control instant (before extrapolation)
     clipped: bool = False
-    law_body_m_s: np.ndarray | None = None  # the law's output before clipping (None if holding)
+    law_body_m_s: tuple[float, ...] | None = None  # the law's output before clipping (None if holding)
     phase: int = 0  # the mission phase of the tick (phase_law.phase_of; 0 = the base)
 
 
 def body_from_ned(v_ned: np.ndarray, yaw_rad: float) -> np.ndarray:
     """Rotate NED vectors (..., 2 or 3) into the body frame of heading yaw (yaw only)."""
+    import numpy as np
+
     v = np.asarray(v_ned, dtype=float)
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
     out = v.copy()
@@ -130,6 +138,8 @@ def relative_ned_m(
     tail: AgentState, head: AgentState, control_ns: int, extrapolate: bool = True
 ) -> np.ndarray:
     """z = p_tail - p_head in NED (3,), both extrapolated to control_ns with their velocities."""
+    import numpy as np
+
     return np.array(_relative_ned(tail, head, control_ns, extrapolate))
 
 
@@ -193,31 +203,35 @@ def altitude_command_down_m_s(config: AgentConfig, own: AgentState, control_ns: 
     return float(min(max(-ALTITUDE_GAIN_PER_S * error_m, -MAX_CLIMB_M_S), MAX_CLIMB_M_S))
 
 
-def takeoff_command(config: AgentConfig, own: AgentState, control_ns: int) -> np.ndarray:
+Velocity = tuple[float, float, float]
+_ZERO: Velocity = (0.0, 0.0, 0.0)
+
+
+def takeoff_command(config: AgentConfig, own: AgentState, control_ns: int) -> Velocity:
     """Climb to (and keep) config.altitude_m with zero horizontal velocity."""
-    return np.array([0.0, 0.0, altitude_command_down_m_s(config, own, control_ns)])
+    return (0.0, 0.0, altitude_command_down_m_s(config, own, control_ns))
 
 
-def hold_command(config: AgentConfig, own: AgentState, control_ns: int) -> np.ndarray:
+def hold_command(config: AgentConfig, own: AgentState, control_ns: int) -> Velocity:
     """Holding: zero horizontal velocity; 2D keeps the altitude loop, 3D stops in place."""
     if config.dims == 2:
         return takeoff_command(config, own, control_ns)
-    return np.zeros(3)
+    return _ZERO
 
 
 def _coast_command(
     config: AgentConfig, own: AgentState, control_ns: int, coast_body_m_s: Sequence[float]
-) -> np.ndarray:
+) -> Velocity:
     """The coast of a fleet pause: the given body velocity; 2D keeps the hold's altitude loop."""
-    coast = np.asarray(coast_body_m_s, dtype=float)
+    coast = [float(x) for x in coast_body_m_s]
     if config.dims == 2:
-        return np.array([coast[0], coast[1], hold_command(config, own, control_ns)[2]])
-    return coast.copy()
+        return (coast[0], coast[1], hold_command(config, own, control_ns)[2])
+    return (coast[0], coast[1], coast[2])
 
 
-def _hold_or_zero(config: AgentConfig, own: AgentState, control_ns: int, own_problem: str) -> np.ndarray:
+def _hold_or_zero(config: AgentConfig, own: AgentState, control_ns: int, own_problem: str) -> Velocity:
     if own_problem:
-        return np.zeros(3)  # nothing to hold the altitude with
+        return _ZERO  # nothing to hold the altitude with
     return hold_command(config, own, control_ns)
 
 
@@ -327,7 +341,7 @@ def compute_command(
         u = law.agent_velocity_floats(z_body, role, d, mu, gain)
         if not all(math.isfinite(x) for x in u):
             raise DesignError(f"non-finite velocity {list(u)}")
-    except (DesignError, np.linalg.LinAlgError) as exc:
+    except DesignError as exc:  # phase_law turns a singular morph solve into one too
         return ControlOutput(
             command_body_m_s=hold_command(config, own, control_ns),
             holding=True,
@@ -352,9 +366,9 @@ def compute_command(
     clipped = speed > config.max_speed_m_s
     u_cmd = [x * (config.max_speed_m_s / speed) for x in u] if clipped else u
     if dims == 2:
-        command = np.array([u_cmd[0], u_cmd[1], altitude_command_down_m_s(config, own, at_ns)])
+        command = (float(u_cmd[0]), float(u_cmd[1]), altitude_command_down_m_s(config, own, at_ns))
     else:
-        command = np.array(u_cmd, dtype=float)
+        command = (float(u_cmd[0]), float(u_cmd[1]), float(u_cmd[2]))
     if config.safety is not None and (guard := _guard(config, own, neighbours, control_ns, phase, command)):
         return ControlOutput(
             command_body_m_s=hold_command(config, own, control_ns),
@@ -367,7 +381,7 @@ def compute_command(
         command_body_m_s=command,
         edges=edges,
         clipped=clipped,
-        law_body_m_s=np.array(u, dtype=float),
+        law_body_m_s=tuple(float(x) for x in u),
         **common,
     )
 
@@ -378,10 +392,14 @@ def _guard(
     neighbours: Mapping[int, AgentState],
     control_ns: int,
     phase: ConfigPhase | None,
-    command_body_m_s: np.ndarray,
+    command_body_m_s: Velocity,
 ) -> str:
     """The separation guard and the geofence (swarm.formation.safety) at the control instant,
     for the command about to be flown: why to hold, or ""."""
+    import numpy as np
+
+    from swarm.formation import safety
+
     command_ned = ned_from_body(command_body_m_s, own.yaw_rad)
     relative = []
     for other in neighbours_of(config, phase):
@@ -449,8 +467,11 @@ def check_config(config: AgentConfig, *, fleet: str, agent_id: int) -> str:
             scaling.validate(spec, VALIDATION_HORIZON_S)
         except ScalingError as exc:
             return f"scaling: {exc}"
-    if config.safety is not None and (problem := safety.share_problem(config.safety)):
-        return f"safety: {problem}"
+    if config.safety is not None:
+        from swarm.formation import safety
+
+        if problem := safety.share_problem(config.safety):
+            return f"safety: {problem}"
     return phase_law.check_phases(config)
 
 

@@ -12,10 +12,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from swarm.errors import DesignError
+
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = [
     "agent_velocity",
@@ -48,6 +50,8 @@ def agent_velocity(
     gain:      c
     Returns the (m,) velocity in the same frame as z, m/s.
     """
+    import numpy as np  # here, not at the top: an agent's tick calls agent_velocity_floats only
+
     z = np.asarray(z, dtype=float)
     if z.ndim != 2:
         raise DesignError(f"z must be (deg, m), got shape {z.shape}")
@@ -89,6 +93,8 @@ def agent_velocity_floats(
 
 def edge_errors(p: np.ndarray, edges: np.ndarray, d: np.ndarray) -> np.ndarray:
     """e_k = ||p_tail - p_head|| - d_k for every edge; edges are 0-based (E, 2)."""
+    import numpy as np
+
     z = p[edges[:, 0]] - p[edges[:, 1]]
     return np.linalg.norm(z, axis=1) - d
 
@@ -106,6 +112,8 @@ def formation_velocities(
     p: (n, m) positions; edges: (E, 2) 0-based (tail, head); d, mu, mu_tilde: (E,).
     Returns (n, m). Gives the same numbers as agent_velocity applied per agent.
     """
+    import numpy as np
+
     tails, heads = edges[:, 0], edges[:, 1]
     z = p[tails] - p[heads]
     norm = np.linalg.norm(z, axis=1)

@@ -26,13 +26,16 @@ hold lead, like the rest of the law):
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import msgspec
-import numpy as np
 
-from swarm.errors import ScalingError
+from swarm.errors import DesignError, ScalingError
 from swarm.formation import law, scaling
 from swarm.messages import AgentConfig, ConfigEdge, ConfigPhase, PhaseEdge
+
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = [
     "smoothstep",
@@ -84,12 +87,17 @@ def all_neighbours(config: AgentConfig) -> list[int]:
 
 
 def _omega_cross(w: float | list[float], r: np.ndarray) -> np.ndarray:
+    import numpy as np
+
     if r.shape[0] == 2:
         return float(w) * np.array([-r[1], r[0]])  # type: ignore[arg-type]
     return np.cross(np.asarray(w, dtype=float), r)
 
 
 def _morph_terms(phase: ConfigPhase, dims: int, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+    # numpy only here, during a morph: an agent that flies none never imports it.
+    import numpy as np
+
     h, dh_dtau = smoothstep((t_s - phase.at_s) / phase.morph_s)
     dh = dh_dtau / phase.morph_s
     z_from = np.array([e.z_from_m for e in phase.edges], dtype=float)
@@ -103,7 +111,10 @@ def _morph_terms(phase: ConfigPhase, dims: int, t_s: float) -> tuple[np.ndarray,
     u = dh * (r_to - r_from) + _omega_cross(phase.angular_velocity, r)
     if phase.velocity:
         u = u + np.asarray(phase.velocity, dtype=float)
-    y = np.linalg.solve(zhat.T @ zhat, u)
+    try:
+        y = np.linalg.solve(zhat.T @ zhat, u)
+    except np.linalg.LinAlgError as exc:  # the tick holds, saying why (control.compute_command)
+        raise DesignError(str(exc)) from None
     return d, zhat @ y
 
 

@@ -7,8 +7,7 @@ Pure functions of time (seconds since the mission's t0). `validate` refuses any 
 from __future__ import annotations
 
 import math
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from swarm.errors import ScalingError
 from swarm.messages import (
@@ -19,6 +18,9 @@ from swarm.messages import (
     ScalingSpec,
 )
 
+if TYPE_CHECKING:
+    import numpy as np
+
 __all__ = ["s_of_t", "ds_of_t", "scale_of_t", "rotation_factor", "validate", "min_scale"]
 
 
@@ -26,6 +28,8 @@ def s_of_t(spec: ScalingSpec, t: float | np.ndarray) -> float | np.ndarray:
     """s(t) (dimensionless). Before t = 0 the signal is held at s(0)."""
     if isinstance(t, float | int):
         return _s_float(spec, max(float(t), 0.0))
+    import numpy as np  # arrays of instants (the simulator, the reports): an agent asks for one
+
     t = np.maximum(t, 0.0)
     match spec:
         case ScalingNone():
@@ -45,6 +49,8 @@ def ds_of_t(spec: ScalingSpec, t: float | np.ndarray) -> float | np.ndarray:
     """s'(t) in 1/s (zero before t = 0)."""
     if isinstance(t, float | int):
         return _ds_float(spec, float(t)) if t >= 0.0 else 0.0
+    import numpy as np
+
     t_arr = np.asarray(t, dtype=float)
     active = t_arr >= 0.0
     tc = np.maximum(t_arr, 0.0)
@@ -128,8 +134,19 @@ def min_scale(spec: ScalingSpec, horizon_s: float) -> tuple[float, float]:
         candidates += [spec.start_s, spec.start_s + spec.duration_s]
     candidates = [c for c in candidates if 0.0 <= c <= max(horizon_s, 0.0)]
     values = [float(scale_of_t(spec, c)) for c in candidates]
-    i = int(np.argmin(values))
+    i = _argmin(values)
     return values[i], candidates[i]
+
+
+def _argmin(values: list[float]) -> int:
+    # numpy's argmin of a list in plain floats: the first minimum, or the first NaN.
+    best = 0
+    for i, v in enumerate(values):
+        if math.isnan(v):
+            return i
+        if v < values[best]:
+            best = i
+    return best
 
 
 def validate(spec: ScalingSpec, horizon_s: float) -> None:

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from swarm import geo
 
 __all__ = ["BootClockMap", "OriginEstimate"]
@@ -89,8 +87,8 @@ class OriginEstimate:
     def report(self, origin: geo.Geodetic, source: str) -> None:
         origin = geo.Geodetic(float(origin.lat_deg), float(origin.lon_deg), float(origin.alt_m))
         if self.reported is not None:
-            moved = geo.geodetic_difference_ned(origin, self.reported, self.reported)
-            if float(np.linalg.norm(moved)) < self.RESET_M:
+            moved = geo.to_ned_m(self.reported, *origin)  # origin - reported, on the reported one
+            if math.hypot(*moved) < self.RESET_M:
                 return  # the same origin, reported again
         self.reported = origin
         self.source = source
@@ -106,9 +104,9 @@ class OriginEstimate:
         if last is not None and math.dist(last, local_ned_m) < self.MIN_STEP_M:
             return
         self._last_local = local_ned_m
-        ned = geo.geodetic_to_ned(ref, lat_e7 * 1e-7, lon_e7 * 1e-7, alt_mm * 1e-3)
+        ned = geo.to_ned_m(ref, lat_e7 * 1e-7, lon_e7 * 1e-7, alt_mm * 1e-3)
         for k in range(3):
-            self._sum[k] += float(ned[k]) - local_ned_m[k]
+            self._sum[k] += ned[k] - local_ned_m[k]
         self._count += 1
 
     def origin(self) -> geo.Geodetic | None:
