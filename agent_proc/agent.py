@@ -1,7 +1,9 @@
 """One agent: its vehicle link, its Zenoh endpoints and the control loop.
 
-Threads: the main thread runs the loop (one tick per control period on the injected clock); the
-MAVLink reader keeps the latest vehicle state; Zenoh callbacks only queue (commands), store (a
+Threads: the main thread runs the loop (one tick per control period on the injected clock) and,
+between ticks, reads the MAVLink link (a link opened with reader_thread=False: the real-time
+process; in lockstep a reader thread keeps the latest vehicle state, the loop waits on sim time);
+Zenoh callbacks only queue (commands), store (a
 validated configuration) or count (liveliness). Nothing a tick needs can block on the network
 except the short vehicle commands (arm, mode), which happen outside the running control loop.
 
@@ -250,7 +252,8 @@ class Agent(FleetCommands, LockstepLoop, PauseSync):
     def controls_vehicle(self) -> bool:
         """May neighbours use this agent's state? Not in error, not while recovering from
         one, and while running only with a vehicle that says OFFBOARD and whose heartbeat is
-        not lost (read from the MAVLink reader thread too: plain attribute reads)."""
+        not lost (read where the link is read too, the reader thread in lockstep: plain attribute
+        reads)."""
         phase = self.phase
         if phase == "error" or self._recover_t0_ns is not None:
             return False
@@ -278,7 +281,7 @@ class Agent(FleetCommands, LockstepLoop, PauseSync):
         self._publish_status(force=True)
         next_ns = self.clock.now_ns()
         while not self.stop.is_set():
-            self.clock.sleep_until_ns(next_ns)
+            self.link.read_until_ns(next_ns, self.clock)  # the vehicle's datagrams meanwhile
             period = self.period_ns()
             started = self.clock.now_ns()
             missed = started - next_ns > period // 2

@@ -1,6 +1,6 @@
 """What an agent tells its neighbours about itself, and what it reads of theirs.
 
-Own state: published as soon as the vehicle reports it (from the MAVLink reader thread), so a
+Own state: published as soon as the vehicle reports it (where the link is read), so a
 neighbour's copy is at most one telemetry period old and already carries the velocity of this
 agent's latest command; a tick that finds no new state since the previous tick publishes the
 latest one again, so there is at least one state per tick. Whether a state may go out at all
@@ -55,7 +55,7 @@ class StateExchange:
         publisher = transport.BlockingPublisher if reliable else transport.StatePublisher
         self.publisher = publisher(session, keys.agent_state(fleet, agent_id))
 
-    # --- own state (MAVLink reader thread and tick) ----------------------------------------
+    # --- own state (where the link is read, and the tick) ------------------------------------
 
     def publish_own(self, vs: VehicleState) -> AgentState:
         """Stamp and number the vehicle's state; publish it if may_publish()."""

@@ -80,6 +80,10 @@ def run(
             clock=link_clock,
             autopilot=opts.autopilot,
             sim_epoch_ns=SIM_EPOCH_NS if opts.lockstep else None,
+            # Real time: the loop reads the link between its ticks (one thread waking per datagram
+            # and per tick, not two: issue 14). Lockstep waits on sim time, which the telemetry
+            # moves: a reader thread keeps moving it while the loop waits.
+            reader_thread=opts.lockstep,
         )
         with link:
             early_status("connecting")

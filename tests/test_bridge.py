@@ -458,3 +458,41 @@ def test_name_cache_answers_without_a_lookup_on_the_callers_thread():
     finally:
         names.close()
     assert names._thread is None
+
+
+def test_a_link_without_a_reader_thread_is_read_by_its_caller():
+    """reader_thread=False (the real-time agent: its loop reads the link between ticks): the
+    blocking calls read while they wait, read_until_ns delivers each state in the caller's
+    thread as it arrives, and the link's own heartbeat still goes out."""
+    port = free_port_base(1)
+    link = VehicleLink(f"udpin:127.0.0.1:{port}", system_id=7, heartbeat_period_s=0.1, reader_thread=False)
+    before = threading.active_count()
+    with link:
+        assert threading.active_count() == before  # no thread of its own
+        vehicle = FakeVehicle(port)
+        try:
+            vehicle.send(heartbeat())
+            assert link.wait_heartbeat(timeout_s=2) == 7
+            vehicle.send(frame("HOME_POSITION", latitude=473977420, longitude=85455940, altitude=488000))
+            vehicle.send(position(1000, 1.0))
+            assert link.wait_state(timeout_s=2).position_local_ned_m[0] == pytest.approx(1.0)
+            link.arm(timeout_s=1.0, retries=0)  # its ACK is read while command_long waits
+            assert [c.command for c in vehicle.commands][-1] == mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+
+            seen: list[tuple[float, str, int]] = []
+            link.on_state = lambda vs: seen.append((vs.position_local_ned_m[0], threading.current_thread().name, time.monotonic_ns()))
+            vehicle.send(position(1100, 2.0))
+            time.sleep(0.05)
+            assert seen == []  # nobody reads meanwhile
+            start = time.monotonic_ns()
+            timer = threading.Timer(0.1, lambda: vehicle.send(position(1200, 3.0)))
+            timer.start()
+            link.read_until_ns(time.time_ns() + 300_000_000)
+            timer.join()
+            assert [x for x, _, _ in seen] == [2.0, 3.0]
+            assert {name for _, name, _ in seen} == {threading.current_thread().name}
+            assert seen[0][2] - start < 20_000_000  # the queued one at once
+            assert 80_000_000 < seen[1][2] - start < 200_000_000  # the next one as it arrived
+            assert vehicle.received >= 3  # the arm, and our heartbeats while reading
+        finally:
+            vehicle.close()

@@ -121,6 +121,12 @@ class VehicleCommands:
     def heartbeat_age_s(self) -> float:
         raise NotImplementedError  # VehicleLink's
 
+    def _wait(self, timeout_s: float) -> None:
+        raise NotImplementedError  # VehicleLink's: under _cond, wait for (or do) the reading
+
+    def _pause_s(self, seconds: float) -> None:
+        raise NotImplementedError  # VehicleLink's
+
     def _require_open(self) -> None:
         if self._conn is None:
             raise VehicleError(f"{self.name}: the link is not open")
@@ -243,7 +249,7 @@ class VehicleCommands:
                     left = deadline - time.monotonic()
                     if left <= 0:
                         break
-                    self._cond.wait(min(left, 0.05))
+                    self._wait(min(left, 0.05))
         raise VehicleError(
             f"{self.name} did not acknowledge {command_name(command)} "
             f"({retries + 1} attempts, {timeout_s:g} s each; heartbeat age {self.heartbeat_age_s():.1f} s)",
@@ -306,7 +312,7 @@ class VehicleCommands:
         end = time.monotonic() + stream_s
         while time.monotonic() < end:
             self.send_velocity_body((0.0, 0.0, 0.0))
-            time.sleep(1.0 / rate_hz)
+            self._pause_s(1.0 / rate_hz)
         self.send_velocity_body((0.0, 0.0, 0.0))
         if autopilot.stream_before_switch:
             self.set_mode_offboard()

@@ -14,7 +14,11 @@ sends from its own port 14580+i-1 to 14540+i-1, so the agent binds `udpin:0.0.0.
 (swarm.mavlink.conventions.default_connection); `out=(host, port)` pins every outgoing packet to
 one address (default for agent i: 127.0.0.1:14580+i-1; see swarm.mavlink.udp).
 
-Reading runs in a background thread that keeps the latest state: `state()` returns at once. The
+Reading runs in a background thread that keeps the latest state: `state()` returns at once; or,
+with `reader_thread=False`, in the caller's thread: it calls `read_until_ns(deadline)` where it
+would sleep (the agent's control loop: one thread wakes for MAVLink and for the tick, not two),
+and every blocking call of the link (wait_heartbeat, wait_state, command_long, start_offboard)
+reads while it waits. The
 measurement stamp maps the autopilot's time_boot_ms to the wall clock, and positions are
 LOCAL_POSITION_NED (float metres) placed on the geodetic map with the vehicle's local origin
 (swarm.mavlink.timesync); GLOBAL_POSITION_INT is the fallback until the origin is known.
@@ -39,7 +43,7 @@ import os
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported: signing needs MAVLink 2
@@ -54,6 +58,7 @@ from swarm.mavlink.timesync import BootClockMap, OriginEstimate  # noqa: E402
 from swarm.mavlink.udp import (  # noqa: E402
     UDP_SCHEMES,
     FixedDestination,
+    LinkStats,
     UdpConnection,
     UdpEndpoint,
     check_port_free,
@@ -99,32 +104,6 @@ class VehicleState:
     updates: int  # number of position updates so far
 
 
-@dataclass
-class LinkStats:
-    received: int = 0
-    bad_data: int = 0
-    bad_data_reason: str = ""
-    sent: int = 0
-    heartbeats: int = 0
-    callback_errors: int = 0
-    by_type: dict[str, int] = field(default_factory=dict)
-    # Dropped foreign traffic: datagrams from another address once the vehicle is known,
-    # messages from another system id, COMMAND_ACKs addressed to someone else.
-    foreign_address: int = 0
-    foreign_system: int = 0
-    foreign_ack: int = 0
-
-    def dropped_counts(self) -> dict[str, int]:
-        """The nonzero drop counters, named as AgentStatus.dropped names them."""
-        counts = {
-            "mavlink_bad_data": self.bad_data,
-            "mavlink_foreign_address": self.foreign_address,
-            "mavlink_foreign_system": self.foreign_system,
-            "mavlink_foreign_ack": self.foreign_ack,
-        }
-        return {k: v for k, v in counts.items() if v}
-
-
 class VehicleLink(VehicleCommands):
     """One MAVLink vehicle. A context manager; opening binds the socket and starts the reader."""
 
@@ -146,6 +125,7 @@ class VehicleLink(VehicleCommands):
         heartbeat_period_s: float = 1.0,
         autopilot: str = "auto",
         sim_epoch_ns: int | None = None,
+        reader_thread: bool = True,
     ) -> None:
         """system_id: the vehicle's MAV_SYS_ID if known (others are ignored); None = the first heard.
 
@@ -155,6 +135,9 @@ class VehicleLink(VehicleCommands):
         sim_epoch_ns: a lockstep plant (sitl_plant.lockstep): its time_boot_ms is simulated time
         since this epoch, so states are stamped sim_epoch_ns + time_boot_ms exactly (no
         BootClockMap); receive times and heartbeat ages stay on `clock`.
+
+        reader_thread=False: no reader thread; the link is read by whoever calls read_until_ns
+        (or any blocking call of the link), from one thread only, which on_state runs in.
         """
         self.connection = connection
         self.autopilot_choice = autopilot
@@ -169,6 +152,7 @@ class VehicleLink(VehicleCommands):
         self.stamp_from_boot_time = stamp_from_boot_time
         self.sim_epoch_ns = sim_epoch_ns
         self.heartbeat_period_s = heartbeat_period_s
+        self.reader_thread = reader_thread
         self.stats = LinkStats()
         self._conn: Any = None
         self._thread: threading.Thread | None = None
@@ -194,7 +178,7 @@ class VehicleLink(VehicleCommands):
         self._updates = 0
         self._last_heartbeat_sent = 0.0
         self._udp: UdpEndpoint | None = None  # UDP connections: the bridge reads the socket itself
-        # Called in the reader thread with every new state (keep it short: it delays reading).
+        # Called in the reading thread with every new state (keep it short: it delays reading).
         self.on_state: Callable[[VehicleState], None] | None = None
 
     # --- lifecycle ---------------------------------------------------------------------------
@@ -246,8 +230,9 @@ class VehicleLink(VehicleCommands):
             conn.setup_signing(self.key, sign_outgoing=True, allow_unsigned_callback=None)
         self._conn = conn
         self._stop.clear()
-        self._thread = threading.Thread(target=self._reader, name="mavlink-reader", daemon=True)
-        self._thread.start()
+        if self.reader_thread:
+            self._thread = threading.Thread(target=self._reader, name="mavlink-reader", daemon=True)
+            self._thread.start()
         return self
 
     def close(self) -> None:
@@ -281,10 +266,18 @@ class VehicleLink(VehicleCommands):
                 self._stop, self.clock, self._handle, self._is_vehicle_heartbeat, self._maybe_send_heartbeat
             )
             return
-        conn = self._conn
         while not self._stop.is_set():
+            self._read_once(0.05)
+
+    def _read_once(self, timeout_s: float) -> None:
+        """One wake-up of the reader: what arrived within timeout_s, then the link's heartbeat."""
+        udp = self._udp
+        if udp is not None:
+            udp.read(timeout_s, self.clock, self._handle, self._is_vehicle_heartbeat)
+        else:
+            conn = self._conn
             try:
-                conn.select(0.05)
+                conn.select(timeout_s)
                 while not self._stop.is_set():
                     msg = conn.recv_msg()
                     if msg is None:
@@ -293,7 +286,36 @@ class VehicleLink(VehicleCommands):
             except Exception as exc:  # a garbled datagram must not kill the reader
                 self.stats.bad_data += 1
                 self.stats.bad_data_reason = repr(exc)[:200]
-            self._maybe_send_heartbeat()
+        self._maybe_send_heartbeat()
+
+    def read_until_ns(self, deadline_ns: int, clock: Clock | None = None) -> None:
+        """reader_thread=False: read the link until `clock` (default the link's) reaches
+        deadline_ns, handling each datagram as it arrives; with the thread: sleep until then."""
+        clock = clock or self.clock
+        if self._thread is not None or self._conn is None:
+            clock.sleep_until_ns(deadline_ns)
+            return
+        while True:
+            remaining_ns = deadline_ns - clock.now_ns()
+            if remaining_ns <= 0:
+                return
+            self._read_once(min(remaining_ns, 50_000_000) / 1e9)
+
+    def _wait(self, timeout_s: float) -> None:
+        """Under self._cond: wait for the reader (its notify), or without one read here."""
+        if self._thread is not None or self._conn is None:
+            self._cond.wait(timeout_s)
+        else:
+            self._read_once(timeout_s)  # self._cond is an RLock: _handle takes it again
+
+    def _pause_s(self, seconds: float) -> None:
+        """time.sleep, reading the link meanwhile when no thread does."""
+        if self._thread is not None or self._conn is None:
+            time.sleep(seconds)
+            return
+        end = time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            self._read_once(left)
 
     def _is_vehicle_heartbeat(self, msg: Any) -> bool:
         return (
@@ -562,7 +584,7 @@ class VehicleLink(VehicleCommands):
                         f"no heartbeat from {self.name} on {self.connection}{where} within "
                         f"{timeout_s:g} s: is the vehicle or the SITL plant running, on these ports?"
                     )
-                self._cond.wait(min(left, 0.1))
+                self._wait(min(left, 0.1))
             self._flown()
             return int(self._system_id or 0)
 
@@ -585,7 +607,7 @@ class VehicleLink(VehicleCommands):
                         f"{self.name} sends heartbeats but no position (LOCAL_POSITION_NED with "
                         f"HOME_POSITION, or GLOBAL_POSITION_INT, and ATTITUDE) within {timeout_s:g} s"
                     )
-                self._cond.wait(min(left, 0.05))
+                self._wait(min(left, 0.05))
 
     def state_or_raise(self, max_age_s: float) -> VehicleState:
         state = self._state

@@ -26,6 +26,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 from swarm.clock import Clock
@@ -33,6 +34,7 @@ from swarm.errors import VehicleError
 from swarm.mavlink import codec
 
 __all__ = [
+    "LinkStats",
     "UdpEndpoint",
     "FixedDestination",
     "NameCache",
@@ -50,6 +52,35 @@ _log = logging.getLogger(__name__)
 RCVBUF_BYTES = 1 << 20
 BATCH = 512  # datagrams read per wake-up before the reader sends its own heartbeat
 _HEADER_LEN_V1 = 6  # pymavlink's parser starts every frame expecting this + 2 bytes
+
+
+@dataclass
+class LinkStats:
+    """A vehicle link's counters (swarm.mavlink.link.VehicleLink.stats; the endpoint counts
+    bad_data and foreign_address on it)."""
+
+    received: int = 0
+    bad_data: int = 0
+    bad_data_reason: str = ""
+    sent: int = 0
+    heartbeats: int = 0
+    callback_errors: int = 0
+    by_type: dict[str, int] = field(default_factory=dict)
+    # Dropped foreign traffic: datagrams from another address once the vehicle is known,
+    # messages from another system id, COMMAND_ACKs addressed to someone else.
+    foreign_address: int = 0
+    foreign_system: int = 0
+    foreign_ack: int = 0
+
+    def dropped_counts(self) -> dict[str, int]:
+        """The nonzero drop counters, named as AgentStatus.dropped names them."""
+        counts = {
+            "mavlink_bad_data": self.bad_data,
+            "mavlink_foreign_address": self.foreign_address,
+            "mavlink_foreign_system": self.foreign_system,
+            "mavlink_foreign_ack": self.foreign_ack,
+        }
+        return {k: v for k, v in counts.items() if v}
 
 
 # The stream the link asks for at its control rate (and GLOBAL_POSITION_INT at 1 Hz): an unsigned
@@ -324,6 +355,8 @@ class UdpEndpoint:
         self._name = name
         self._vehicle_addr: tuple[str, int] | None = None
         self._vehicle_seen = 0.0  # time.monotonic() of the vehicle address's last datagram
+        self._buf = bytearray(65536)
+        self._view = memoryview(self._buf)
         self.rcvbuf_bytes = 0
         try:
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
@@ -346,26 +379,39 @@ class UdpEndpoint:
     ) -> None:
         """Read until `stop`: every parsed message goes to deliver(msg, recv_ns, addr); idle()
         runs after each wake-up (the link's own heartbeat)."""
-        sock = self.sock
-        buf = bytearray(65536)
-        view = memoryview(buf)
         while not stop.is_set():
-            try:
-                ready, _, _ = select.select([sock], [], [], 0.05)
-                for _ in range(BATCH if ready else 0):
-                    try:
-                        n, addr = sock.recvfrom_into(buf)
-                    except (BlockingIOError, InterruptedError):
-                        break
-                    except OSError as exc:
-                        if exc.errno == errno.ECONNREFUSED:  # an ICMP error (udpbcast connects)
-                            continue
-                        raise
-                    self._datagram(view[:n], addr, clock.now_ns(), deliver, is_vehicle_heartbeat)
-            except Exception as exc:  # the reader must survive anything a datagram does
-                self.stats.bad_data += 1
-                self.stats.bad_data_reason = repr(exc)[:200]
+            self.read(0.05, clock, deliver, is_vehicle_heartbeat)
             idle()
+
+    def read(
+        self,
+        timeout_s: float,
+        clock: Clock,
+        deliver: Callable[[Any, int, tuple[str, int]], None],
+        is_vehicle_heartbeat: Callable[[Any], bool],
+    ) -> int:
+        """One wake-up: wait up to timeout_s for a datagram, then read what is queued (at most
+        BATCH); returns how many datagrams were read. Never raises for what a datagram does."""
+        sock = self.sock
+        view = self._view
+        count = 0
+        try:
+            ready, _, _ = select.select([sock], [], [], max(timeout_s, 0.0))
+            for _ in range(BATCH if ready else 0):
+                try:
+                    n, addr = sock.recvfrom_into(self._buf)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError as exc:
+                    if exc.errno == errno.ECONNREFUSED:  # an ICMP error (udpbcast connects)
+                        continue
+                    raise
+                count += 1
+                self._datagram(view[:n], addr, clock.now_ns(), deliver, is_vehicle_heartbeat)
+        except Exception as exc:  # the reader must survive anything a datagram does
+            self.stats.bad_data += 1
+            self.stats.bad_data_reason = repr(exc)[:200]
+        return count
 
     def _datagram(
         self,
