@@ -9,6 +9,7 @@ truth frame keeps the exact key names of the contract in docs/design.md.
 from __future__ import annotations
 
 import math
+import re
 from typing import Annotated, Any, Literal, TypeVar, get_args
 
 import msgspec
@@ -530,10 +531,28 @@ def encode(msg: msgspec.Struct) -> bytes:
     """JSON bytes of a message. Non-finite floats are refused (JSON has no NaN)."""
     data = _encoder.encode(msg)
     # msgspec encodes nan/inf as null; a null where a float belongs would decode as an error on
-    # the other side, so refuse at the source with the offending message named.
-    if b"null" in data and _has_nonfinite(msgspec.to_builtins(msg)):
+    # the other side, so refuse at the source with the offending message named. Most nulls are
+    # None fields (every ControlReport has some): msgpack writes each float as 0xcb and 8 bytes
+    # big-endian, a non-finite one 0xcb 0x7f|0xff 0xf?, so without that pattern there is none,
+    # for a microsecond instead of the ~20 us of the walk (issue 14: one report per tick).
+    if (
+        b"null" in data
+        and _may_be_nonfinite(msg)
+        and _has_nonfinite(msgspec.to_builtins(msg))
+    ):
         raise WireError(f"{type(msg).__name__} contains a non-finite number")
     return data
+
+
+_msgpack = msgspec.msgpack.Encoder()
+_NONFINITE_MSGPACK = re.compile(rb"\xcb[\x7f\xff][\xf0-\xff]")
+
+
+def _may_be_nonfinite(msg: msgspec.Struct) -> bool:
+    try:
+        return _NONFINITE_MSGPACK.search(_msgpack.encode(msg)) is not None
+    except (OverflowError, TypeError, ValueError):  # what msgpack cannot write (ints over 64 bits)
+        return True
 
 
 def _has_nonfinite(obj: Any) -> bool:

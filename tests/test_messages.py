@@ -104,3 +104,18 @@ def test_non_finite_numbers_are_refused_at_the_source():
     state.yaw_rad = float("nan")
     with pytest.raises(WireError, match="non-finite"):
         m.encode(state)
+    # beside the nulls of None fields too, wherever the number is
+    report = next(x for x in _examples() if isinstance(x, m.ControlReport))
+    report.mission_t0_ns = report.coast_body_m_s = None
+    assert b"null" in m.encode(report)
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        for where in ("command", "edge", "timing"):
+            broken = msgspec.structs.replace(report, command_body_m_s=list(report.command_body_m_s))
+            if where == "command":
+                broken.command_body_m_s[1] = bad
+            elif where == "edge":
+                broken.edges = [msgspec.structs.replace(broken.edges[0], z_body_m=[1.0, bad])]
+            else:
+                broken.timing = msgspec.structs.replace(broken.timing, jitter_s=bad)
+            with pytest.raises(WireError, match="non-finite"):
+                m.encode(broken)
