@@ -9,6 +9,7 @@ the agent's one-worker Zenoh runtime to every process it starts next (a router o
 stalls the whole fleet when one client is blackholed: tests/test_router_stall.py)."""
 
 import os
+import sys
 from typing import Any
 
 __all__ = ["AGENT_ENVIRONMENT", "AgentOptions", "main", "run", "set_agent_environment"]
@@ -34,9 +35,15 @@ AGENT_ENVIRONMENT = {
 
 
 def set_agent_environment() -> None:
-    """The agent's environment, for this process only (setdefault: what is set already wins)."""
+    """The agent's environment, for this process only (setdefault: what is set already wins).
+
+    And hashlib without OpenSSL: pymavlink's dialect imports hashlib, whose _hashlib maps
+    libcrypto (3.4 MB of an agent's RSS, issue 14) for the one hash an agent computes, the
+    sha256 of MAVLink 2 signing, which CPython has built in (hashlib falls back to _sha256)."""
     for name, value in AGENT_ENVIRONMENT.items():
         os.environ.setdefault(name, value)
+    if "_hashlib" not in sys.modules:
+        sys.modules["_hashlib"] = None  # type: ignore[assignment]  # import _hashlib: ImportError
 
 
 def main(argv: list[str] | None = None) -> int:

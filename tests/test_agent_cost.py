@@ -189,13 +189,19 @@ for raw in configs:
     own = states[cfg.agent_id]
     out.append([list(control.compute_command(cfg, own, states, now_ns, t0_ns).command_body_m_s),
                 list(control.takeoff_command(cfg, own, now_ns))])
-print(msgspec.json.encode({"numpy": sorted(m for m in sys.modules if m.split(".")[0] == "numpy"), "out": out}).decode())
+from swarm.mavlink import codec
+signature = codec.Signing(bytes(range(32))).sign(b"frame", 1_700_000_000_000_000_000)
+print(msgspec.json.encode({
+    "numpy": sorted(m for m in sys.modules if m.split(".")[0] == "numpy"), "out": out,
+    "openssl": sys.modules.get("_hashlib") is not None, "signature": signature.hex(),
+}).decode())
 """
 
 
 def test_an_agent_flies_its_ticks_without_numpy():
     """An agent process (issue 14: numpy is ~19 MB of its memory) checks its configuration and
-    computes its ticks without importing numpy, and gets the numbers it would get with it."""
+    computes its ticks without importing numpy, and gets the numbers it would get with it; it
+    signs without OpenSSL."""
     import subprocess
     import sys
 
@@ -230,6 +236,11 @@ def test_an_agent_flies_its_ticks_without_numpy():
     run = subprocess.run([sys.executable, "-c", _WITHOUT_NUMPY], input=payload, capture_output=True, check=True)
     got = msgspec.json.decode(run.stdout)
     assert got["numpy"] == []
+    # nor OpenSSL (libcrypto, 3.4 MB): MAVLink signing's sha256 is CPython's own, the same bytes
+    from swarm.mavlink import codec
+
+    assert got["openssl"] is False
+    assert got["signature"] == codec.Signing(bytes(range(32))).sign(b"frame", 1_700_000_000_000_000_000).hex()
     assert not any(control.compute_command(c, states[c.agent_id], states, now_ns, t0_ns).holding for c in configs)
     assert got["out"] == [
         [list(control.compute_command(c, states[c.agent_id], states, now_ns, t0_ns).command_body_m_s),
