@@ -305,7 +305,7 @@ def test_control_reports_carry_inputs_and_timing_and_replay_exactly(paper):
             paper.harness.configs[r.agent_id], r,
             lambda ref: states.get((ref.agent_id, ref.seq, ref.stamp_ns)), paper.t0_ns,
         )
-        assert again.command_body_m_s.tolist() == r.command_body_m_s
+        assert list(again.command_body_m_s) == r.command_body_m_s
         checked += 1
     assert checked > 100
 
