@@ -39,8 +39,9 @@ from swarm.net import transport  # noqa: E402
 
 __all__ = ["main", "build_parser", "options_from_args"]
 
-# design.md: a CPU-busy Python thread (here the MAVLink reader next to the loop) adds ~5 ms of
-# latency to the others at the default 5 ms switch interval.
+# design.md: a CPU-busy Python thread adds ~5 ms of latency to the others at the default 5 ms
+# switch interval. In real time the loop reads MAVLink itself; in lockstep the MAVLink reader
+# runs next to the loop, and the config queryable's callback has a thread of its own.
 SWITCH_INTERVAL_S = 0.0005
 
 
