@@ -14,21 +14,24 @@ from typing import Any
 __all__ = ["AGENT_ENVIRONMENT", "AgentOptions", "main", "run", "set_agent_environment"]
 
 # Read once, when numpy and pymavlink are first imported and when the first Zenoh session opens:
-# one OpenBLAS thread (the agent's vectors have 2-3 elements), few Zenoh worker threads (an agent
-# has a handful of keys: acc and net handed over to app) and pymavlink's `common` dialect (all
-# the link uses) instead of the `all` dialect mavutil loads by default. The environment still wins.
-# TX has a worker of its own and RX two: closing a transport whose peer vanished without a FIN
-# (out of radio range, a cut cable) flushes into the dead socket for seconds, and it holds the
-# worker it runs on, so nothing else on that runtime moved, keep-alives included. With this
-# runtime in a router (tests/router_stall.py --router-env ZENOH_RUNTIME=..., 2026-12-22):
-#   TX and RX handed over to app (the first value): 2.52 s routing nothing, 3 of 3 trials;
-#   TX on its own worker, RX handed over: 2.5-5 s in 3 of 4 trials (it had passed 2 of 2 before);
-#   TX and RX on one worker each (net too): 2.4-5 s in 5 of 6;
-#   TX on its own, RX on two workers (this value): 0.06-0.09 s in 7 of 7, as on Zenoh's defaults.
+# one OpenBLAS thread (the agent's vectors have 2-3 elements), Zenoh's default runtime written
+# out (so that a ZENOH_RUNTIME leaked from a parent cannot shrink it) and pymavlink's `common`
+# dialect (all the link uses) instead of the `all` dialect mavutil loads by default. The
+# environment still wins. No runtime is handed over to another: closing a transport whose peer
+# vanished without a FIN (out of radio range, a cut cable) flushes into the dead socket for
+# seconds and holds the worker it runs on, so nothing else on that runtime moved, keep-alives
+# included. With the runtime in a router (tests/router_stall.py --burners 2 --router-env
+# ZENOH_RUNTIME=..., 2026-12-22), trials in which the healthy clients' states stopped 2.5 s:
+#   TX and RX handed over to app (the first value): 3 of 3;
+#   TX on its own worker, RX handed over: 3 of 4;
+#   TX and RX on one worker each (net too): 5 of 6;
+#   TX on one worker, RX on two, acc and net handed over to app: 0 of 7 at first, then 3 of 6
+#   (and the S8 rehearsal's test_router_stall[agent]) alternating with
+#   Zenoh's defaults (this value): 0 of 6 (0.04 s gaps).
 AGENT_ENVIRONMENT = {
     "OPENBLAS_NUM_THREADS": "1",
-    "ZENOH_RUNTIME": "(app:(worker_threads:1),acc:(handover:app),tx:(worker_threads:1),"
-    "rx:(worker_threads:2),net:(handover:app))",
+    "ZENOH_RUNTIME": "(app:(worker_threads:1),acc:(worker_threads:1),tx:(worker_threads:1),"
+    "rx:(worker_threads:2),net:(worker_threads:1))",
     "MAVLINK_DIALECT": "common",
 }
 

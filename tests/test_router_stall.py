@@ -14,8 +14,10 @@ it. On that runtime the close of the dead transport (its 1 s lease, then a 2.5 s
 dead socket) holds the only worker. `python tests/router_stall.py --router-env
 ZENOH_RUNTIME=<the agent's old runtime>` reproduces it alone (2.52, 2.52, 2.52 s). A TX worker
 of its own was not enough (2.5-5 s in 3 of 4 trials on a loaded machine: the flush also holds
-the RX worker that saw the lease expire); TX on one worker and RX on two is (0 of 7), and is
-what the agents now run with (agent_proc.AGENT_ENVIRONMENT).
+the RX worker that saw the lease expire); TX on one worker and RX on two, with acc and net
+handed over to app, passed 7 of 7 and then stalled 3 of 6 (and in the S8 rehearsal). The agents
+now run Zenoh's default runtime, written out in agent_proc.AGENT_ENVIRONMENT (0 of 6 alternating
+with that one).
 What the cut does cost: the router drops client 2's routes and liveliness token 3.5 s after the
 cut (its 1 s lease, then the flush: the router's own 10 s lease / 4).
 """
