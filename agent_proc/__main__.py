@@ -7,7 +7,8 @@ By default agent I binds udpin:0.0.0.0:<agent-port-base + I - 1> (where PX4 SITL
 and sends to 127.0.0.1:<plant-port-base + I - 1> (where it listens). With --mavlink CONN any
 pymavlink connection string is used as is; then --mavlink-out pins the replies to one address
 (without it, pymavlink answers whoever it heard from). SIGTERM/SIGINT stop the agent cleanly
-(exit 0) after leaving the vehicle as --on-exit says.
+(exit 0) after leaving the vehicle as --on-exit says. SIGUSR1 cuts it off from Zenoh (its session
+closed; it keeps commanding its vehicle), SIGUSR2 brings it back (`swarm run`'s isolate / rejoin).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import sys  # noqa: E402
 import threading  # noqa: E402
 
 from agent_proc.agent import AgentOptions  # noqa: E402
+from agent_proc.isolation import ISOLATE_SIGNAL, REJOIN_SIGNAL, IsolationSwitch  # noqa: E402
 from agent_proc.process import run  # noqa: E402
 from swarm.errors import SwarmError  # noqa: E402
 from swarm.mavlink.autopilot import AUTOPILOT_CHOICES  # noqa: E402
@@ -165,9 +167,18 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    # `swarm run`'s isolate / rejoin faults: the handler only says what is wanted, the control
+    # loop does it (agent_proc.isolation).
+    isolation = IsolationSwitch()
+
+    def on_isolation(signum: int, _frame: object) -> None:
+        isolation.wanted = signum == ISOLATE_SIGNAL
+
+    signal.signal(ISOLATE_SIGNAL, on_isolation)
+    signal.signal(REJOIN_SIGNAL, on_isolation)
     try:
         opts = options_from_args(args)
-        return run(opts, stop=stop)
+        return run(opts, stop=stop, isolation=isolation)
     except SwarmError as exc:
         logging.getLogger("agent").error("%s", exc)
         return 1

@@ -37,6 +37,7 @@ from typing import Any, Literal
 
 from agent_proc.exchange import StateExchange
 from agent_proc.fleet_commands import FleetCommands
+from agent_proc.isolation import Isolation, IsolationSwitch, SessionSlot
 from agent_proc.lifecycle import OFFBOARD_PHASES, Phase
 from agent_proc.lockstep_loop import LockstepLoop
 from agent_proc.pause_sync import PauseSync
@@ -94,7 +95,7 @@ class AgentOptions:
     lockstep_timeout_s: float = 5.0  # wall seconds to wait for a neighbour's state of this tick
 
 
-class Agent(FleetCommands, LockstepLoop, PauseSync):
+class Agent(FleetCommands, LockstepLoop, PauseSync, Isolation):
     """The lifecycle and the loop. Construct with an open session and an open vehicle link.
 
     Use as a context manager (or call shutdown()): leaving it leaves the vehicle as on_exit
@@ -109,7 +110,11 @@ class Agent(FleetCommands, LockstepLoop, PauseSync):
         *,
         clock: Clock | None = None,
         stop: threading.Event | None = None,
+        sessions: SessionSlot | None = None,
+        isolation: IsolationSwitch | None = None,
     ) -> None:
+        """sessions (the slot `session` came from) and isolation: what makes the isolate and
+        rejoin faults possible (agent_proc.isolation); without them the agent never isolates."""
         self.opts = opts
         self.me = opts.agent_id
         self.fleet = opts.fleet
@@ -146,17 +151,29 @@ class Agent(FleetCommands, LockstepLoop, PauseSync):
         self._late_neighbours: set[int] = set()  # lockstep: waited out once, not waited for again
         self._scheduled: list[FleetCommand] = []  # commands with a later at_ns (lockstep schedule)
 
-        f, me = self.fleet, self.me
-        # Everything declared on the session, released in reverse order by shutdown().
+        self._slot = sessions
+        self._isolation = isolation if sessions is not None else None
+        # The own state's publisher and the neighbours' caches live as long as the agent (an
+        # isolation detaches them, a rejoin attaches them to the new session); every other
+        # endpoint is declared by _declare_endpoints, again after a rejoin.
+        self.states = StateExchange(
+            session, self.fleet, self.me, self.counter, may_publish=self.controls_vehicle,
+            faults=opts.faults, reliable=opts.lockstep,
+        )
+        self._init_pause()
+        try:
+            self._endpoints = self._declare_endpoints(session)
+        except BaseException:
+            self.states.close()
+            raise
+        link.on_state = self._on_vehicle_state
+
+    def _declare_endpoints(self, session: Any) -> contextlib.ExitStack:
+        """Declare every endpoint but the state exchange's on `session`; returns what releases
+        them (in reverse order). At construction and again after a rejoin (agent_proc.isolation)."""
+        opts, f, me = self.opts, self.fleet, self.me
         with contextlib.ExitStack() as endpoints:
             keep = endpoints.enter_context
-            self.states = keep(
-                StateExchange(
-                    session, f, me, self.counter, may_publish=self.controls_vehicle,
-                    faults=opts.faults, reliable=opts.lockstep,
-                )
-            )
-            self.state_pub = self.states.publisher
             # Lockstep: nothing may be dropped (the record of a deterministic run is complete).
             control_pub = transport.BlockingPublisher if opts.lockstep else transport.StatePublisher
             self.control_pub = keep(control_pub(session, keys.agent_control(f, me)))
@@ -167,10 +184,13 @@ class Agent(FleetCommands, LockstepLoop, PauseSync):
             self.liveliness = keep(transport.LivelinessWatcher(session, f, "agent"))
             self.token = keep(transport.declare_alive(session, f, "agent", me))
             self.queryable = keep(transport.serve_config(session, f, me, self._on_config))
-            self._open_pause(keep)  # the fleet-wide pause (agent_proc.pause_sync)
+            self._open_pause(session, keep)  # the fleet-wide pause (agent_proc.pause_sync)
             # Constructed: keep them open past this block (a failure above releases them).
-            self._endpoints = endpoints.pop_all()
-        link.on_state = self._on_vehicle_state
+            return endpoints.pop_all()
+
+    @property
+    def state_pub(self) -> Any:
+        return self.states.publisher
 
     def __enter__(self) -> Agent:
         return self
@@ -302,6 +322,7 @@ class Agent(FleetCommands, LockstepLoop, PauseSync):
         # The tick's instant, read once: in lockstep the plant steps as soon as every setpoint
         # of this instant is in, so the clock may already read the next instant once _fly has
         # sent ours. Scheduled commands fall due by the tick's instant, not by that.
+        self._isolation_step()  # the launcher's isolate / rejoin (agent_proc.isolation)
         tick_ns = self.clock.now_ns()
         self._ticks += 1
         if self.opts.lockstep:
@@ -557,8 +578,12 @@ class Agent(FleetCommands, LockstepLoop, PauseSync):
             self._publish_status(force=True)
         except SwarmError:
             pass
-        try:
-            self._endpoints.close()
-        except Exception as exc:  # e.g. the session already closed: every release was tried
-            _log.debug("release: %s", exc)
+        worker = self._isolation_worker
+        if worker is not None:
+            worker.join(5.0)  # a release or an opening under way (the session is the slot's)
+        for release in (self._endpoints, self.states):
+            try:
+                release.close()
+            except Exception as exc:  # e.g. the session already closed: every release was tried
+                _log.debug("release: %s", exc)
 

@@ -52,8 +52,11 @@ class StateExchange:
         self._lock = threading.Lock()
         self._own: AgentState | None = None
         self._fresh = False  # published since the last tick
+        self._followed: set[int] = set()
+        self._last_heard: dict[int, AgentState] = {}  # isolated: what was heard last
         publisher = transport.BlockingPublisher if reliable else transport.StatePublisher
-        self.publisher = publisher(session, keys.agent_state(fleet, agent_id))
+        self._publisher_type = publisher
+        self.publisher: Any = publisher(session, keys.agent_state(fleet, agent_id))
 
     # --- own state (MAVLink reader thread and tick) ----------------------------------------
 
@@ -99,7 +102,9 @@ class StateExchange:
 
     def follow(self, neighbours: Iterable[int]) -> None:
         """Listen to exactly these neighbours' states (a new configuration)."""
-        wanted = set(neighbours)
+        wanted = self._followed = set(neighbours)
+        if self.session is None:  # isolated: attach() listens to them
+            return
         for nid in list(self._caches):
             if nid not in wanted:
                 self._caches.pop(nid).close()
@@ -110,7 +115,9 @@ class StateExchange:
             )
 
     def neighbour_states(self) -> dict[int, AgentState]:
-        states: dict[int, AgentState] = {}
+        """The latest state of each followed neighbour (isolated, or just back: the last one
+        heard, which ages into stale as a silent neighbour's does)."""
+        states = {nid: st for nid, st in self._last_heard.items() if nid in self._followed}
         for nid, cache in self._caches.items():
             latest = cache.poll().get(nid)
             if latest is not None:
@@ -121,6 +128,26 @@ class StateExchange:
     def injected_drops(self) -> int:
         """Neighbour states discarded by --fault-drop (the experiment's own losses)."""
         return sum(cache.injected_drops for cache in self._caches.values())
+
+    # --- isolation (agent_proc.isolation) ---------------------------------------------------
+
+    def detach(self, offline: Any) -> list[Any]:
+        """Publish nothing, hear nothing from now on (the publisher becomes `offline`); returns
+        the endpoints to undeclare. neighbour_states() keeps the last states heard."""
+        self._last_heard = self.neighbour_states()
+        caches, self._caches = list(self._caches.values()), {}
+        with self._lock:  # the MAVLink reader thread publishes under it
+            old, self.publisher = self.publisher, offline
+        self.session = None
+        return [*caches, old]
+
+    def attach(self, session: Any) -> None:
+        """Publish and listen again, on a new session (after detach)."""
+        self.session = session
+        publisher = self._publisher_type(session, keys.agent_state(self.fleet, self.me))
+        with self._lock:
+            self.publisher = publisher
+        self.follow(self._followed)
 
     # --- lifecycle --------------------------------------------------------------------------
 

@@ -25,6 +25,7 @@ __all__ = ["LockstepLoop", "SETPOINT_RESEND_S"]
 _log = logging.getLogger("agent")
 
 SETPOINT_RESEND_S = 0.25  # wall seconds without the next instant before a resend
+ISOLATION_POLL_S = 0.05  # with isolation faults possible: how often a wait looks at the switch
 
 
 class LockstepLoop:
@@ -60,10 +61,18 @@ class LockstepLoop:
                     self._close_tick(tick_ns)
                     next_ns = tick_ns + self.period_ns()
                 continue
-            while not clock.wait_until_ns(next_ns, SETPOINT_RESEND_S) and not self.stop.is_set():
-                # No telemetry of the next instant: a datagram (our setpoint, or the plant's
-                # telemetry) may have been lost; the same setpoint again is harmless.
-                self.link.resend_setpoint()
+            poll_s = ISOLATION_POLL_S if self._isolation is not None else SETPOINT_RESEND_S
+            resend_at = time.monotonic() + SETPOINT_RESEND_S
+            while not self.stop.is_set():
+                # Sim time may stand at a fault gate that waits for our isolation or rejoin.
+                self._isolation_step()
+                if clock.wait_until_ns(next_ns, poll_s):
+                    break
+                if time.monotonic() >= resend_at:
+                    # No telemetry of the next instant: a datagram (our setpoint, or the plant's
+                    # telemetry) may have been lost; the same setpoint again is harmless.
+                    self.link.resend_setpoint()
+                    resend_at = time.monotonic() + SETPOINT_RESEND_S
             if self.stop.is_set():
                 break
             tick_ns = clock.now_ns()

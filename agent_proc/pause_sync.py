@@ -49,11 +49,14 @@ PAUSE_WAIT_S = 1.0  # lockstep: wall seconds to wait for a paused agent's messag
 class PauseSync:
     """Agent's fleet-pause methods (a mixin: it uses the Agent's state)."""
 
-    def _open_pause(self: Agent, keep: Any) -> None:
-        session, f, me = self.session, self.fleet, self.me
+    def _open_pause(self: Agent, session: Any, keep: Any) -> None:
+        """The pause's endpoints (at construction and again after a rejoin)."""
+        f, me = self.fleet, self.me
         publisher = transport.BlockingPublisher if self.opts.lockstep else transport.ReliablePublisher
         self.pause_pub = keep(publisher(session, keys.agent_pause(f, me)))
         self.pause_in = keep(transport.Inbox(session, keys.all_agent_pauses(f), PauseWish, self.counter))
+
+    def _init_pause(self: Agent) -> None:
         self.fleet_clock: FleetClock | None = None
         self._pause_pending: list[PauseWish] = []
         self._pause_seq = 0

@@ -14,6 +14,7 @@ import threading
 import time
 
 from agent_proc.agent import Agent, AgentOptions
+from agent_proc.isolation import IsolationSwitch, SessionSlot
 from swarm.clock import SIM_EPOCH_NS, Clock, LockstepClock, WallClock
 from swarm.errors import VehicleError
 from swarm.mavlink.link import VehicleLink
@@ -44,10 +45,15 @@ def _connect_vehicle(link: VehicleLink, opts: AgentOptions, stop: threading.Even
 
 
 def run(
-    options: AgentOptions, *, stop: threading.Event | None = None, clock: Clock | None = None
+    options: AgentOptions,
+    *,
+    stop: threading.Event | None = None,
+    clock: Clock | None = None,
+    isolation: IsolationSwitch | None = None,
 ) -> int:
     """Session, vehicle, lifecycle, loop; blocks until stop is set. Returns the exit code:
-    0 stopped on request, 1 the vehicle never answered."""
+    0 stopped on request, 1 the vehicle never answered. isolation: the launcher's isolate /
+    rejoin requests (agent_proc.isolation; the session is then closed and opened again)."""
     opts = options
     stop = stop or threading.Event()
     if clock is None:
@@ -58,9 +64,10 @@ def run(
     keys.validate_fleet(opts.fleet)
     started = time.monotonic()
     with (
-        transport.open_session(opts.zenoh, lease_ms=transport.AGENT_LEASE_MS) as session,
+        SessionSlot(opts.zenoh, lease_ms=transport.AGENT_LEASE_MS) as slot,
         contextlib.ExitStack() as early,
     ):
+        session = slot.open()
         status_pub = early.enter_context(
             transport.ReliablePublisher(session, keys.agent_status(opts.fleet, opts.agent_id))
         )
@@ -99,5 +106,5 @@ def run(
                 vs.geodetic_source if vs else "?", time.monotonic() - started, session_s,
             )
             early.close()  # from here on the Agent publishes the status
-            with Agent(opts, session, link, clock=clock, stop=stop) as agent:
+            with Agent(opts, session, link, clock=clock, stop=stop, sessions=slot, isolation=isolation) as agent:
                 return agent.run()

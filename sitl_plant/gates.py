@@ -10,7 +10,9 @@ grid). The loop (sitl_plant.lockstep) then
 - on release, takes the vehicles of the stopped or killed agents out of the barrier at once
   (`leave`) and expects those of continued agents back from this instant (`join`: the barrier
   waits for their setpoint of the instant, as for any member, and their liveliness may be late
-  to come back, so it is not held against them until they deliver).
+  to come back, so it is not held against them until they deliver); keeps the vehicles of
+  isolated agents (`isolate`: cut off from Zenoh, still ticking) in the barrier although their
+  liveliness is gone, until a release names them in `rejoin`.
 The Zenoh callback (GateService's) only records requests under a lock; the loop applies them.
 """
 
@@ -30,6 +32,8 @@ class Release:
     leave: list[int]
     join: list[int]
     mute: list[int]
+    isolate: list[int] = field(default_factory=list)
+    rejoin: list[int] = field(default_factory=list)
 
 
 @dataclass
@@ -40,6 +44,7 @@ class FaultGates:
     held_ns: int | None = None  # the gate sim time stands at (published in ClockSample.gate_ns)
     releases: list[Release] = field(default_factory=list)
     joining: set[int] = field(default_factory=set)  # joined at a release, no setpoint yet
+    isolated: set[int] = field(default_factory=set)  # members whose liveliness is gone by design
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def __post_init__(self) -> None:
@@ -63,7 +68,9 @@ class FaultGates:
                     return LockstepGateReply(ok=True, sim_ns=now_ns)  # a retry
                 return LockstepGateReply(ok=False, sim_ns=now_ns, reason=f"no gate at {req.gate_ns}")
             if not any(r.gate_ns == req.gate_ns for r in self.releases):
-                self.releases.append(Release(req.gate_ns, list(req.leave), list(req.join), list(req.mute)))
+                self.releases.append(Release(
+                    req.gate_ns, list(req.leave), list(req.join), list(req.mute), list(req.isolate), list(req.rejoin)
+                ))
             return LockstepGateReply(ok=True, sim_ns=now_ns)
 
     def due(self, now_ns: int) -> int | None:

@@ -15,7 +15,8 @@ Membership:
 - joining: before the first step every vehicle is expected; once one has joined the others have
   `timeout_s` (wall clock) to join, else they are dropped (named) and time goes on;
 - leaving: a vehicle whose agent's liveliness token (swarm/<fleet>/alive/agent/<id>) is gone
-  leaves at once; its vehicle then fails safe in sim time, as in real time;
+  leaves at once; its vehicle then fails safe in sim time, as in real time (not one of an
+  isolated agent, named at a fault gate: it still ticks, cut off from Zenoh only);
 - dropped: a vehicle whose setpoint for the current instant does not come within `timeout_s` of
   wall-clock time is dropped, reported by name (log and status line), and time goes on;
 - rejoining: a vehicle that is not a member rejoins when its setpoint for the current instant
@@ -248,8 +249,11 @@ class LockstepLoop:
             except ValueError:
                 continue
         self._seen_alive |= alive
+        if self.gates.held_ns is not None:
+            return  # at a fault gate the release says who leaves (an isolated agent still ticks)
         for vid in sorted(self.barrier.members):
-            if vid in self._seen_alive and vid not in alive and vid not in self.gates.joining:
+            gates = self.gates
+            if vid in self._seen_alive and vid not in alive and vid not in gates.joining | gates.isolated:
                 self.barrier.leave(vid)
 
     def _at_gate(self, wall: float) -> bool:
@@ -287,6 +291,13 @@ class LockstepLoop:
             if b.delivered.get(vid, -1) < current:
                 gates.joining.add(vid)
             b.events.append(f"vehicle {vid} expected back in the lockstep barrier at t = {current / 1000:.3f} s")
+        for vid in release.isolate:
+            gates.isolated.add(vid)
+            b.members.add(vid)  # its token went while sim time stood at the gate
+            b.left.discard(vid)
+            b.events.append(f"vehicle {vid} stays in the lockstep barrier: agent {vid} is isolated (no Zenoh)")
+        for vid in release.rejoin:
+            gates.isolated.discard(vid)
         gates.held_ns = None
         b.tick_wall = wall  # the wall timeout of the joined starts now, not at the last step
         if release.join:

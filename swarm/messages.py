@@ -453,7 +453,9 @@ class LockstepGate(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     is armed when it runs with --lockstep-gated. op "release": go on from the gate at gate_ns,
     vehicles `leave` out of the barrier at once, vehicles `join` expected in it from this
     instant, vehicles `mute` get no step telemetry until a release joins them (a stopped agent
-    then wakes to the current instant, not to a backlog of missed ones)."""
+    then wakes to the current instant, not to a backlog of missed ones), vehicles `isolate`
+    stay members although their agents' liveliness is gone (an isolate fault: the agent still
+    ticks, cut off from Zenoh) until a release names them in `rejoin`."""
 
     op: Literal["arm", "release"]
     at_ns: list[StampNs] = []
@@ -461,6 +463,8 @@ class LockstepGate(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     leave: list[int] = []
     join: list[int] = []
     mute: list[int] = []
+    isolate: list[int] = []
+    rejoin: list[int] = []
     v: int = SCHEMA_VERSION
 
 
@@ -476,7 +480,7 @@ EventKind = Literal["fault", "exit", "respawn", "recovered", "lost", "back", "re
 
 class FleetEvent(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """Something that happened to the fleet's processes (swarm/<fleet>/events, from `swarm run`):
-    a scenario fault applied (kind "fault", action kill|stop|cont|restart), a process that exited
+    a scenario fault applied (kind "fault", action kill|stop|cont|restart|isolate|rejoin), a process that exited
     on its own or was killed (kind "exit", with its exit code), an agent process started again
     (kind "respawn": --respawn or a restart fault) and back in the mission ("recovered").
     From the ground station (source "ground", [recovery] on_agent_lost = "reform"): an agent

@@ -13,7 +13,9 @@ reads from the start command on swarm/<fleet>/cmd.
   gate every agent has finished the tick of that instant and sim time stands; the launcher applies
   the instant's faults and waits until what they do is visible to the fleet (a stopped or killed
   agent's liveliness token gone, a continued agent's back, each plus SETTLE_S of wall time so
-  every peer's view agrees), then releases the gate with the barrier changes (leave / join). So
+  every peer's view agrees; the same for an isolated agent, whose session closes, and one that
+  rejoins), then releases the gate with the barrier changes (leave / join; an isolated agent's
+  vehicle stays in the barrier: it still ticks). So
   every agent meets the fault on the same tick, and the event's stamp is the gate instant itself.
 
 Deaths. An agent process that exits (any code, a fault's SIGKILL included) no longer stops the
@@ -49,6 +51,8 @@ __all__ = [
 ]
 
 RESPAWN_DELAY_S = 1.0
+# What agent_proc.__main__ takes for an isolate fault (it closes its Zenoh session) and a rejoin.
+ISOLATION_SIGNALS = {"isolate": signal.SIGUSR1, "rejoin": signal.SIGUSR2}
 SETTLE_S = 1.0  # wall seconds after the launcher sees a token change, for every peer to see it
 CONDITION_TIMEOUT_S = 30.0  # a gate is released anyway after this (named in the log)
 EXIT_DIED = 3  # swarm run's exit code: an agent process died during the run and did not come back
@@ -231,9 +235,11 @@ class FaultRunner:
         wall = time.monotonic()
         leave, join, waiting = [], [], []
         mute = [f.agent for f in gate.faults if f.action == "stop"]
+        isolate = [f.agent for f in gate.faults if f.action == "isolate"]
+        rejoin = [f.agent for f in gate.faults if f.action == "rejoin"]
         final: dict[int, str] = {}
         for fault in gate.faults:
-            final[fault.agent] = "gone" if fault.action in ("kill", "stop") else "back"
+            final[fault.agent] = "gone" if fault.action in ("kill", "stop", "isolate") else "back"
         for agent, want in final.items():
             seen = (str(agent) not in alive) if want == "gone" else (str(agent) in alive)
             if seen:
@@ -242,6 +248,8 @@ class FaultRunner:
                 gate.seen_since.pop(agent, None)
             if not seen or wall - gate.seen_since[agent] < SETTLE_S:
                 waiting.append(agent)
+            if agent in isolate or agent in rejoin:
+                continue  # it never left the barrier: it ticks on, cut off from Zenoh only
             (leave if want == "gone" else join).append(agent)
         if waiting and wall - gate.started < CONDITION_TIMEOUT_S:
             return
@@ -251,7 +259,9 @@ class FaultRunner:
                 f" not seen gone or back within {CONDITION_TIMEOUT_S:g} s; releasing anyway"
             )
         reply = request_gate(
-            self._session, self.fleet, LockstepGate(op="release", gate_ns=gate.at_ns, leave=leave, join=join, mute=mute)
+            self._session, self.fleet, LockstepGate(
+                op="release", gate_ns=gate.at_ns, leave=leave, join=join, mute=mute, isolate=isolate, rejoin=rejoin
+            )
         )
         if not reply.ok:
             raise LaunchError(f"lockstep fault gate at {gate.at_ns} not released: {reply.reason}")
@@ -270,6 +280,9 @@ class FaultRunner:
             sent = alive and child.signal(signal.SIGSTOP)
         elif fault.action == "cont":
             sent = alive and child.signal(signal.SIGCONT)
+        elif fault.action in ("isolate", "rejoin"):
+            # The agent closes its Zenoh session / opens a new one (agent_proc.isolation).
+            sent = alive and child.signal(ISOLATION_SIGNALS[fault.action])
         detail = f"faults[{fault.index}]" + ("" if sent else " (the process was not running: nothing sent)")
         self._event("fault", name, stamp_ns, agent=agent, action=fault.action, detail=detail)
         if fault.action == "restart":

@@ -3,22 +3,24 @@
     [[faults]]
     at_s = 8.0           # mission time (seconds after the common t0)
     agent = 2            # the agent id (1..n)
-    action = "kill"      # kill | stop | cont | restart
+    action = "kill"      # kill | stop | cont | restart | isolate | rejoin
 
 What each action does to the agent's process (its whole process group):
     kill      SIGKILL
     stop      SIGSTOP (hung: it neither ticks nor publishes; its lease runs out after 1 s)
     cont      SIGCONT (after a stop)
     restart   SIGKILL if it is still alive, then a new process of the same agent at once
-
-`isolate` and `rejoin` (cutting the agent's Zenoh traffic both ways) are reserved by the format
-and refused here with a clear error: `swarm run` does not implement them yet.
+    isolate   SIGUSR1: the agent closes its Zenoh session (its traffic is cut both ways, its
+              liveliness token goes) and keeps commanding its vehicle (agent_proc.isolation)
+    rejoin    SIGUSR2 (after an isolate): a new session, every endpoint declared again
 
 Checked when the scenario is loaded, before anything starts (errors name `faults[i].key`):
 the keys and their types, at_s finite, >= 0 and before duration_s, entries in time order, the
 agent id, and each agent's sequence of actions: a stop only of a running process, a cont only
 after a stop, a kill only of a live process (`swarm run --respawn` brings a killed agent back
-by itself; the scenario is judged without it).
+by itself; the scenario is judged without it), an isolate only of a running process that is not
+isolated, a rejoin only of an isolated one (a kill or a restart ends an isolation: the new
+process is not isolated).
 """
 
 from __future__ import annotations
@@ -35,10 +37,9 @@ from swarm.errors import ScenarioError
 if TYPE_CHECKING:
     from swarm.formation.scenario import Scenario
 
-__all__ = ["Fault", "ACTIONS", "SUPPORTED_ACTIONS", "attach_faults", "parse_faults"]
+__all__ = ["Fault", "ACTIONS", "attach_faults", "parse_faults"]
 
 ACTIONS = ("kill", "stop", "cont", "restart", "isolate", "rejoin")
-SUPPORTED_ACTIONS = ("kill", "stop", "cont", "restart")
 
 
 class _FaultFile(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -54,7 +55,7 @@ class Fault:
     index: int  # its place in the file's [[faults]] (0-based), for messages
     at_s: float
     agent: int
-    action: Literal["kill", "stop", "cont", "restart"]
+    action: Literal["kill", "stop", "cont", "restart", "isolate", "rejoin"]
 
     @property
     def label(self) -> str:
@@ -68,6 +69,7 @@ def parse_faults(raw: list[dict[str, Any]], n_agents: int, duration_s: float) ->
     faults: list[Fault] = []
     # What each agent's process is doing after the faults so far, in file (= time) order.
     state = {i: "running" for i in range(1, n_agents + 1)}
+    isolated: set[int] = set()  # cut off from Zenoh by an isolate, not rejoined yet
     prev_at = -math.inf
     for i, table in enumerate(raw):
         key = f"faults[{i}]"
@@ -77,11 +79,6 @@ def parse_faults(raw: list[dict[str, Any]], n_agents: int, duration_s: float) ->
             raise _decode_error(exc, prefix=f".{key}") from None
         if entry.action not in ACTIONS:
             raise ScenarioError(f"{key}.action = {entry.action!r}: expected one of {', '.join(ACTIONS)}")
-        if entry.action not in SUPPORTED_ACTIONS:
-            raise ScenarioError(
-                f"{key}.action = {entry.action!r}: not implemented by swarm run yet (cutting one"
-                f" agent's Zenoh traffic); supported: {', '.join(SUPPORTED_ACTIONS)}"
-            )
         at = float(entry.at_s)
         if not math.isfinite(at):
             raise ScenarioError(f"{key}.at_s = {entry.at_s}: not a finite number")
@@ -95,15 +92,29 @@ def parse_faults(raw: list[dict[str, Any]], n_agents: int, duration_s: float) ->
             raise ScenarioError(f"{key}.agent = {entry.agent}: no such agent (ids 1..{n_agents})")
         now = state[entry.agent]
         problem = {
+            ("isolate", "stopped"): "stopped (isolate a running process)",
+            ("isolate", "dead"): "its process is dead (killed before)",
+            ("rejoin", "stopped"): "stopped (cont it first)",
+            ("rejoin", "dead"): "its process is dead (killed before; the new process is not isolated)",
             ("stop", "stopped"): "already stopped",
             ("stop", "dead"): "its process is dead (killed before)",
             ("cont", "running"): "not stopped (a cont follows a stop)",
             ("cont", "dead"): "its process is dead (killed before)",
             ("kill", "dead"): "already dead (killed before; restart starts it again)",
         }.get((entry.action, now))
+        if not problem and entry.action == "isolate" and entry.agent in isolated:
+            problem = "already isolated (a rejoin comes first)"
+        if not problem and entry.action == "rejoin" and entry.agent not in isolated:
+            problem = "not isolated (a rejoin follows an isolate of the same agent)"
         if problem:
             raise ScenarioError(f"{key}.action = {entry.action!r} on agent {entry.agent} at t = {at:g} s: {problem}")
-        state[entry.agent] = {"kill": "dead", "stop": "stopped"}.get(entry.action, "running")
+        state[entry.agent] = {"kill": "dead", "stop": "stopped", "cont": "running", "restart": "running"}.get(
+            entry.action, now
+        )
+        if entry.action == "isolate":
+            isolated.add(entry.agent)
+        elif entry.action in ("rejoin", "kill", "restart"):
+            isolated.discard(entry.agent)
         prev_at = at
         faults.append(Fault(index=i, at_s=at, agent=entry.agent, action=entry.action))  # type: ignore[arg-type]
     return tuple(faults)

@@ -3,8 +3,8 @@
 how long the formation took to reconverge after each incident.
 
 An incident is a fault (or an agent's own death) until the fleet can be whole again: a stop until
-the agent's cont, a kill or a death until the agent is "recovered" (running in the mission after a
-respawn or a restart), a cont or a restart's recovery at once. It reconverged at the first truth
+the agent's cont, an isolate until its rejoin, a kill or a death until the agent is "recovered"
+(running in the mission after a respawn or a restart), a cont or a restart's recovery at once. It reconverged at the first truth
 frame from the incident's end from which the worst edge error stays below RECONVERGED_TOL_M for
 RECONVERGED_HOLD_S. `judged` is the steady state after the last incident reconverged (at least
 MIN_JUDGED_S long): what `swarm run` judges a fault run on instead of the last half of the run.
@@ -60,12 +60,12 @@ def fault_section(run: RunData, geo: Any) -> dict[str, Any] | None:
     worst = np.abs(geo.errors).max(axis=1) if geo is not None and geo.t.size else np.zeros(0)
     incidents = []
     for k, ev in enumerate(events):
-        starts = ev["kind"] == "fault" and ev["action"] in ("stop", "kill", "restart")
+        starts = ev["kind"] == "fault" and ev["action"] in ("stop", "kill", "restart", "isolate")
         died = ev["kind"] == "exit" and not (ev["detail"] or "").startswith("fault")
         if not (starts or died) or ev["t_s"] is None:
             continue
         agent = ev["agent"]
-        want = ("fault", "cont") if ev["action"] == "stop" else ("recovered", "")
+        want = {"stop": ("fault", "cont"), "isolate": ("fault", "rejoin")}.get(ev["action"], ("recovered", ""))
         end = next(
             (e for e in events[k + 1:] if e["agent"] == agent and (e["kind"], e["action"] if e["kind"] == "fault" else "") == want),
             None,
