@@ -47,7 +47,7 @@ def _faults(*entries: tuple[float, int, str]) -> str:
 @pytest.mark.parametrize(
     "text, message",
     [
-        (_faults((5.0, 2, "pause")), "faults[0].action = 'pause': expected one of kill, stop, cont, restart"),
+        (_faults((5.0, 2, "pause")), "faults[0].action = 'pause': expected one of kill, stop, cont, restart, isolate, rejoin"),
         (_faults((5.0, 7, "stop")), "faults[0].agent = 7: no such agent (ids 1..4)"),
         (_faults((5.0, 0, "kill")), "faults[0].agent = 0: no such agent"),
         (_faults((-1.0, 2, "kill")), "faults[0].at_s = -1: must lie in [0, duration_s = 20)"),
@@ -57,8 +57,17 @@ def _faults(*entries: tuple[float, int, str]) -> str:
         (_faults((5.0, 2, "stop"), (6.0, 2, "stop")), "faults[1].action = 'stop' on agent 2 at t = 6 s: already stopped"),
         (_faults((5.0, 2, "kill"), (6.0, 2, "kill")), "faults[1].action = 'kill' on agent 2 at t = 6 s: already dead"),
         (_faults((5.0, 2, "kill"), (6.0, 2, "cont")), "faults[1].action = 'cont' on agent 2 at t = 6 s: its process is dead"),
-        (_faults((5.0, 2, "isolate")), "faults[0].action = 'isolate': not implemented by swarm run yet"),
-        (_faults((5.0, 2, "rejoin")), "faults[0].action = 'rejoin': not implemented by swarm run yet"),
+        (_faults((5.0, 2, "rejoin")), "faults[0].action = 'rejoin' on agent 2 at t = 5 s: not isolated"),
+        (_faults((5.0, 2, "isolate"), (6.0, 3, "rejoin")), "faults[1].action = 'rejoin' on agent 3 at t = 6 s: not isolated"),
+        (_faults((5.0, 2, "isolate"), (6.0, 2, "isolate")), "faults[1].action = 'isolate' on agent 2 at t = 6 s: already isolated"),
+        (_faults((5.0, 2, "isolate"), (6.0, 2, "rejoin"), (7.0, 2, "rejoin")),
+         "faults[2].action = 'rejoin' on agent 2 at t = 7 s: not isolated"),
+        (_faults((5.0, 2, "isolate"), (6.0, 2, "kill"), (7.0, 2, "rejoin")),
+         "faults[2].action = 'rejoin' on agent 2 at t = 7 s: its process is dead"),
+        (_faults((5.0, 2, "isolate"), (6.0, 2, "restart"), (7.0, 2, "rejoin")),
+         "faults[2].action = 'rejoin' on agent 2 at t = 7 s: not isolated"),
+        (_faults((5.0, 2, "stop"), (6.0, 2, "isolate")), "faults[1].action = 'isolate' on agent 2 at t = 6 s: stopped"),
+        (_faults((5.0, 2, "kill"), (6.0, 2, "isolate")), "faults[1].action = 'isolate' on agent 2 at t = 6 s: its process is dead"),
         (PAPER + '\n[[faults]]\nat_s = 5.0\nagent = 2\naction = "kill"\nsignal = 9\n', "faults[0].signal: unknown key"),
         (PAPER + '\n[[faults]]\nat_s = 5.0\naction = "kill"\n', "faults[0].agent: missing required key"),
         (PAPER + '\n[[faults]]\nat_s = "soon"\nagent = 2\naction = "kill"\n', "faults[0].at_s: expected `float`"),
@@ -77,6 +86,9 @@ def test_good_faults_parse_in_time_order() -> None:
         (5.0, 2, "stop"), (6.0, 2, "cont"), (8.0, 3, "kill"), (9.0, 3, "restart")
     ]
     assert parse_scenario(PAPER).faults == ()
+    sc = parse_scenario(_faults((5.0, 2, "isolate"), (6.0, 3, "isolate"), (7.0, 2, "rejoin"), (8.0, 2, "isolate"),
+                                (9.0, 3, "stop"), (9.5, 3, "cont"), (10.0, 3, "rejoin"), (11.0, 2, "kill")))
+    assert [f.action for f in sc.faults] == ["isolate", "isolate", "rejoin", "isolate", "stop", "cont", "rejoin", "kill"]
 
 
 @pytest.mark.parametrize(
