@@ -7,7 +7,8 @@ opened again, agent_proc.isolation): during the isolation its liveliness is gone
 hold for "neighbour 2 not alive") and nothing of it is recorded, its vehicle stays in the lockstep
 barrier (the agent still ticks), the fleet pauses (the fleet-wide pause) and resumes on one tick
 after the rejoin, the run exits 0 and the formation reconverges: the report's steady state (the
-last half of a 30 s mission, 15-30 s) is below 0.05 m.
+last half of a 30 s mission, 15-30 s) is below 0.05 m. The same faults in real time, judged
+only on what a loaded machine cannot break.
 """
 
 from __future__ import annotations
@@ -150,6 +151,47 @@ def test_isolate_and_rejoin_are_marked_in_the_plot(isolate_run: RunResult) -> No
         assert [t.get_text().strip() for t in axes[-1].texts] == ["isolate agent2", "rejoin agent2"]
     finally:
         plt.close(fig)
+
+
+@pytest.mark.slow
+def test_real_time_isolate_and_rejoin(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """Real time, the same faults: only what a loaded machine cannot break is asserted (the
+    numbers are printed). The ground station's rejoiner sees agent 2 leave and come back, finds
+    it running the mission with the same t0 and configuration, and leaves it alone."""
+    root = tmp_path_factory.mktemp("isolate_rt")
+    path = root / "isolate.toml"
+    path.write_text(_scenario())
+    out = root / "run"
+    fleet = new_fleet("fir")
+    base = free_port_base(8)
+    proc = subprocess.run(
+        [PY, "-m", "swarm", "run", str(path), "--out", str(out), "--duration", "20", "--converge-tol", "0.25",
+         "--fleet", fleet, "--agent-port-base", str(base), "--plant-port-base", str(base + 4)],
+        capture_output=True, text=True, timeout=600, cwd=REPO,
+    )
+    print(proc.stdout[-3000:], proc.stderr[-3000:])
+    run = RunResult(out, proc.returncode, proc.stdout, proc.stderr, fleet)
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-3000:]
+    events = [decode(d, FleetEvent) for _t, _l, _p, d in iter_messages(run.mcap, [keys.fleet_events(run.fleet)])]
+    assert [(e.kind, e.agent, e.action) for e in events] == [("fault", 2, "isolate"), ("fault", 2, "rejoin")]
+    for ev, at in zip(events, (ISOLATE_S, REJOIN_S), strict=True):
+        assert ev.t_s is not None and at <= ev.t_s < at + 1.0, (ev.t_s, at)
+    # Between the two signals agent 2 published next to nothing: only what went out before it
+    # acted on the first (its next tick; a stalled process publishes nothing either). 50 Hz
+    # would be ~150 states.
+    lo, hi = events[0].stamp_ns, events[1].stamp_ns
+    states = _agent2_stamps(run, "state")
+    inside = [s for s in states if lo < s < hi]
+    print(f"agent 2 states recorded between the isolate and the rejoin: {len(inside)}"
+          f" (the last {(max(inside) - lo) / NS if inside else 0:.3f} s after the isolate)")
+    assert len(inside) < 30
+    assert any(s > hi for s in states)
+    ground = (run.out / "logs" / "ground.log").read_text()
+    assert "agent 2 lost (liveliness)" in ground and "agent 2 is back (liveliness)" in ground
+    (inc,) = _report(run)["faults"]["incidents"]
+    print(f"real time: back {inc['back_after_s']} s after the isolate, reconverged {inc['reconverged_after_s']} s"
+          f" after it; pauses {_report(run)['pauses']}")
+    assert inc["what"] == "isolate" and inc["reconverged_after_s"] is not None
 
 
 def test_a_fault_scenario_with_isolate_and_rejoin_is_accepted_by_swarm_run_checks() -> None:
