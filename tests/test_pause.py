@@ -292,7 +292,7 @@ def test_a_frozen_agent_pauses_the_whole_fleet_on_one_clock_in_lockstep(tmp_path
     # (agent 2's first ticks after SIGCONT are at its old instant, before it knows: not counted).
     resume = {}
     for aid in (1, 3, 4):
-        back = next((r for r in controls[aid] if r.stamp_ns > stop_ns and not r.holding), None)
+        back = next((r for r in controls[aid] if r.stamp_ns > first[aid] and not r.holding), None)
         assert back is not None, f"agent {aid} never resumed: {logs[aid][-1500:]}"
         resume[aid] = back
     assert len({r.stamp_ns for r in resume.values()}) == 1, {a: r.stamp_ns for a, r in resume.items()}

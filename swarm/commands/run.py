@@ -316,12 +316,16 @@ class _Run:
                 time.sleep(0.2)
 
     def shutdown(self) -> dict[str, int | None]:
-        """Stop in reverse start order, the recorder and the router last; SIGKILL what does not
-        stop within the grace period."""
+        """Stop in reverse start order, the recorder last; SIGKILL what does not stop within the
+        grace period. The router is stopped once the others are gone, with a grace of its own:
+        stopped with them, it closed its clients' transports while they were closing theirs,
+        and on a loaded machine that outlasted the shared 5 s (the S13 rehearsal, 2026-12-22:
+        the TLS router of test_launcher's secure run was SIGKILLed, exit -9)."""
         order = [c for c in reversed(self.children) if c.name not in ("recorder", "router")]
         order += [c for c in self.children if c.name == "recorder"]
-        order += [c for c in self.children if c.name == "router"]
+        routers = [c for c in self.children if c.name == "router"]
         codes = process.stop_all([c.proc for c in order if c.proc is not None], _GRACE_S)
+        codes.update(process.stop_all([c.proc for c in routers if c.proc is not None], _GRACE_S))
         codes.update({p.name: p.returncode for p in self.retired})
         return codes
 
