@@ -15,10 +15,13 @@ from __future__ import annotations
 
 import json
 import subprocess
+from pathlib import Path
 
 import pytest
 from support import PY, REPO, RunResult, free_port_base, new_fleet
 
+from swarm.errors import ScenarioError
+from swarm.formation.scenario import load_scenario
 from swarm.messages import ControlReport, FleetEvent, decode
 from swarm.net import keys
 from swarm.recording.mcap_io import iter_messages
@@ -194,49 +197,18 @@ def test_real_time_isolate_and_rejoin(tmp_path_factory: pytest.TempPathFactory) 
     assert inc["what"] == "isolate" and inc["reconverged_after_s"] is not None
 
 
-@pytest.mark.slow
-@pytest.mark.lockstep
-def test_with_reform_an_isolated_agent_is_lost_and_taken_back_like_a_stopped_one(
-    tmp_path_factory: pytest.TempPathFactory,
-) -> None:
-    """scenarios/octahedron_rejoin_3d.toml with its stop / cont of agent 6 (2 s, 4 s) made an
-    isolate / rejoin: the ground station judges it lost at 3 s, the five re-form without it, it is
-    back at the 6 s switch with the full octahedron, as after the stop (tests/test_reform.py);
-    then agent 3 is killed (exit 3, as there)."""
+def test_isolate_with_reform_is_refused_naming_the_fault(tmp_path: Path) -> None:
+    """scenarios/octahedron_rejoin_3d.toml with its stop / cont of agent 6 made an isolate / rejoin:
+    refused before anything starts. Flown in the S14 rehearsal (2026-12-22), agent 5 waited 5 s
+    for the rejoined agent 6's states after the 11 s switch gave them an edge (the new session had
+    no link to agent 5 yet) and the survivors' sub-shape was 0.20 m off."""
     text = (REPO / "scenarios" / "octahedron_rejoin_3d.toml").read_text()
     assert text.count('action = "stop"') == 1 and text.count('action = "cont"') == 1
-    root = tmp_path_factory.mktemp("isolate_reform")
-    path = root / "octahedron_isolate.toml"
+    path = tmp_path / "octahedron_isolate.toml"
     path.write_text(text.replace('action = "stop"', 'action = "isolate"').replace('action = "cont"', 'action = "rejoin"'))
-    out = root / "run"
-    fleet = new_fleet("fio")
-    base = free_port_base(12)
-    proc = subprocess.run(
-        [PY, "-m", "swarm", "run", str(path), "--lockstep", "--out", str(out), "--fleet", fleet,
-         "--agent-port-base", str(base), "--plant-port-base", str(base + 6)],
-        capture_output=True, text=True, timeout=600, cwd=REPO,
-    )
-    print(proc.stdout[-3000:], proc.stderr[-3000:])
-    run = RunResult(out, proc.returncode, proc.stdout, proc.stderr, fleet)
-    assert run.returncode == 3, run.stdout[-2000:] + run.stderr[-3000:]  # agent 3's death
-    report = _report(run)
-    t0 = report["t0_ns"]
-    events = [decode(d, FleetEvent) for _t, _l, _p, d in iter_messages(run.mcap, [keys.fleet_events(run.fleet)])]
-    # The launcher's and the ground station's events on exact sim instants (their order between
-    # the two sources may vary).
-    expected = [
-        ("fault", "isolate", 6, 2.0), ("lost", "", 6, 3.0), ("reform", "switch", None, 3.0),
-        ("fault", "rejoin", 6, 4.0), ("back", "", 6, 6.0), ("reform", "switch", None, 6.0),
-        ("fault", "kill", 3, 10.0), ("exit", "", 3, 10.0), ("lost", "", 3, 11.0), ("reform", "switch", None, 11.0),
-    ]
-    seen = sorted((e.stamp_ns - t0, e.kind, e.action, e.agent) for e in events)
-    assert seen == sorted((round(at * NS), kind, action, agent) for kind, action, agent, at in expected), seen
-    switches = sorted((e for e in events if e.kind == "reform"), key=lambda e: e.stamp_ns)
-    assert [s.agents for s in switches] == [[1, 2, 3, 4, 5], [1, 2, 3, 4, 5, 6], [1, 2, 4, 5, 6]]
-    held = report["recovery"]["members_after_last_switch"]
-    rel = held["angular_velocity_rad_s"]["relative_error"]
-    print(f"reform: sub-shape max |e| {held['sub_shape_max_abs_error_m']:.5f} m, rotation {100 * rel:.3f} % off")
-    assert held["sub_shape_max_abs_error_m"] < 0.05 and rel < 0.01
+    with pytest.raises(ScenarioError, match=r"faults\[0\]\.action = 'isolate': not supported with recovery"):
+        load_scenario(path)
+
 
 
 def test_a_fault_scenario_with_isolate_and_rejoin_is_accepted_by_swarm_run_checks() -> None:

@@ -121,6 +121,14 @@ def parse_recovery(table: dict[str, Any], scenario: Scenario) -> Recovery:
                 'recovery.on_agent_lost = "reform": not supported with [[phases]] yet (a reform'
                 " flies on with the base motion and scaling); use \"pause\" or drop the phases"
             )
+        cut = next((f for f in scenario.faults if f.action in ("isolate", "rejoin")), None)
+        if cut is not None:
+            raise ScenarioError(
+                f'faults[{cut.index}].action = {cut.action!r}: not supported with recovery.on_agent_lost'
+                ' = "reform" yet (a rejoined agent\'s new Zenoh session reaches the peers of the edges'
+                " a later switch gives it only once scouting links them: a neighbour waited 5 s for"
+                ' its states); use stop / cont, or on_agent_lost = "pause"'
+            )
         check_reformable(scenario)
     return recovery
 
