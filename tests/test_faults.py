@@ -563,8 +563,8 @@ def test_agent_sigstop_detected_by_lease_then_sigcont_rejoins(ff: FaultFleet) ->
                        if r.agent_id == nb and r.stamp_ns > int(gone)), (  # type: ignore[arg-type]
                 f"agent {nb} never saw the lease of agent 3 expire")
     finally:
+        cont_ns = time.time_ns()  # before the signal (see the failsafe test)
         proc.signal(signal.SIGCONT)
-    cont_ns = time.time_ns()
 
     def back() -> int | None:
         return back_in_mission_ns(h, 3, cont_ns, ff.t0_ns) if "3" in ff.agents_alive.alive() else None
@@ -604,8 +604,8 @@ def test_agent_hung_shorter_than_its_lease_comes_back(ff: FaultFleet) -> None:
                  5, "the failsafe of vehicle 4")
         wait_for(lambda: time.time_ns() >= hang_ns + int(SHORT_HANG_S * NS), 5, "the short hang")
     finally:
+        cont_ns = time.time_ns()  # before the signal (see the failsafe test)
         proc.signal(signal.SIGCONT)
-    cont_ns = time.time_ns()
     lease_lapsed = any(ident == "4" and not alive for ident, alive, _ns in ff.agents_alive.events())
     if lease_lapsed:  # the box stalled this process past the lease: a long hang (recovers too)
         print("note: the lease of agent 4 lapsed during the hang (machine stall)")
@@ -729,8 +729,12 @@ def test_agent_failsafe_recovers_by_itself_without_a_ground_station(ff: FaultFle
         failsafe_ns = time.time_ns()
         wait_for(lambda: time.time_ns() >= hang_ns + int(SHORT_HANG_S * NS), 5, "the short hang")
     finally:
+        # Before the signal: a stopped agent stamps nothing, and once continued it may publish
+        # before this process runs again (S15, 2026-12-22: reading MAVLink in its own loop, agent
+        # 2 published "error" and went on to "arming" within 2 ms of the SIGCONT, stamped before
+        # a cont_ns taken after it).
+        cont_ns = time.time_ns()
         proc.signal(signal.SIGCONT)
-    cont_ns = time.time_ns()
     _report("selfheal_failsafe_seen_s", (failsafe_ns - hang_ns) / NS)
 
     def first(state: str, after_ns: int) -> AgentStatus | None:
