@@ -303,7 +303,9 @@ def test_a_frozen_agent_pauses_the_whole_fleet_on_one_clock_in_lockstep(tmp_path
     later = [r for rs in controls.values() for r in rs if r.stamp_ns >= resumed_ns]
     assert {r.mission_t0_ns for r in later} == {epoch}
     assert any(r.agent_id == 2 and not r.holding for r in later), "agent 2 never flew again"
-    frozen_s = {r.t_s for aid in (1, 3, 4) for r in controls[aid] if stop_ns < r.stamp_ns < resumed_ns}
+    # From each agent's own first hold (S16: agent 4, a tick later than 1 and 3, flew that tick on
+    # to t = 4.64 s before it held at the fleet's 4.62 s; the issue allows one period).
+    frozen_s = {r.t_s for aid in (1, 3, 4) for r in controls[aid] if first[aid] <= r.stamp_ns < resumed_ns}
     assert len(frozen_s) == 1, sorted(frozen_s)[:5]
     print(f"paused at mission t = {frozen_s.pop():.3f} s for {(resumed_ns - stop_ns) / NS:.2f} s (sim)")
     edges = _design_edges(tmp_path / "run.mcap")
