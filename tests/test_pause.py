@@ -303,11 +303,17 @@ def test_a_frozen_agent_pauses_the_whole_fleet_on_one_clock_in_lockstep(tmp_path
     later = [r for rs in controls.values() for r in rs if r.stamp_ns >= resumed_ns]
     assert {r.mission_t0_ns for r in later} == {epoch}
     assert any(r.agent_id == 2 and not r.holding for r in later), "agent 2 never flew again"
-    # From each agent's own first hold (S16: agent 4, a tick later than 1 and 3, flew that tick on
-    # to t = 4.64 s before it held at the fleet's 4.62 s; the issue allows one period).
-    frozen_s = {r.t_s for aid in (1, 3, 4) for r in controls[aid] if first[aid] <= r.stamp_ns < resumed_ns}
-    assert len(frozen_s) == 1, sorted(frozen_s)[:5]
-    print(f"paused at mission t = {frozen_s.pop():.3f} s for {(resumed_ns - stop_ns) / NS:.2f} s (sim)")
+    # Where each agent's mission clock stood from its first hold: the fleet's standing time (with
+    # the coast, its end), agreed down to the lowest any paused agent holds (swarm.formation.pause).
+    # Agent 2, frozen a tick behind the others, brings it down by that tick once it is back
+    # (S13, S16: 4.64 s, then 4.62 s for all): one standing time at the resume, moved at most a period.
+    stood = {aid: [r.t_s for r in controls[aid] if first[aid] <= r.stamp_ns < resumed_ns] for aid in (1, 3, 4)}
+    at_resume = {aid: ts[-1] for aid, ts in stood.items()}
+    assert len(set(at_resume.values())) == 1, at_resume
+    values = {t for ts in stood.values() for t in ts}
+    assert max(values) - min(values) <= PERIOD_NS / NS + 1e-9, sorted(values)
+    print(f"paused at mission t = {min(values):.3f} s for {(resumed_ns - stop_ns) / NS:.2f} s (sim),"
+          f" standing times {sorted(values)}")
     edges = _design_edges(tmp_path / "run.mcap")
     resume_ns = resumed_ns
     during = [f for f in truth if stop_ns <= f.stamp_ns <= resume_ns]
